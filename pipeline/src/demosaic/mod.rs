@@ -1,0 +1,3 @@
+//! RGBP demosaicing (paper section 3.1).
+
+pub mod median;

@@ -1,0 +1,2 @@
+//! The `mesopic` command-line program.
+fn main() {}
