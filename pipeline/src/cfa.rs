@@ -131,8 +131,9 @@ impl CfaTile {
     /// The channel sampled at image position (x, y).
     #[inline]
     pub fn channel_at(&self, x: usize, y: usize) -> Channel {
-        let n = self.size;
-        self.sites[(y % n) * n + (x % n)]
+        // Tiles are 2x2 or 4x4: a mask replaces the (slow, run-time) modulo.
+        let m = self.size - 1;
+        self.sites[(y & m) * self.size + (x & m)]
     }
 
     /// How many sites of channel `c` one tile holds.

@@ -1,3 +1,314 @@
-//! RGBP demosaicing (paper section 3.1).
+//! RGBP demosaicing (paper section 3.1; model.md section 1).
+//!
+//! [`Demosaicer`] turns a raw [`MosaicView`] into four full-resolution planes R, G, B, P (sensor
+//! DN with the black level subtracted), with one of two methods:
+//! - [`Method::Paper`], the paper's steps 1-5: `P_high = b(m_P(I))`, `C_low = b(m_c(I))`,
+//!   denoise, `P_c,low = b(m_c(P_high))`, `C_high = P_high / P_c,low * C_low`;
+//! - [`Method::Bilinear`], Kumar et al. 2009 as the paper describes it: `C_low` as the colour
+//!   planes, no ratio restore (the "before" of comparisons).
+//!
+//! and one of three denoisers ([`Denoise`]): the default impulse filter on the raw mosaic
+//! (keeps 1-3 px detail), the paper's exact 7x7 median of each interpolated plane, or none.
+//!
+//! All arithmetic is integer (u16 samples, u32 sums, fixed-point reciprocals) except the
+//! ratio, which is IEEE f32 with one rounding rule, so the output is bit-identical on x86_64
+//! and aarch64. [`Demosaicer::new`] makes every buffer; [`Demosaicer::process`] writes into the
+//! caller's planes and allocates nothing (with `threads == 1`; see [`DemosaicConfig::threads`]).
 
+mod impulse;
+mod interp;
+pub mod layout;
 pub mod median;
+mod ratio;
+pub mod reference;
+mod simd;
+
+use crate::cfa::{CfaTile, Channel};
+use crate::error::PipelineError;
+use crate::frame::MosaicView;
+use crate::isa::Isa;
+use crate::planes::{Plane, Rgbp};
+use impulse::{impulse_rows, ImpulseRows, ImpulseScratch};
+use interp::{normconv_rows, ClassRows, InterpScratch};
+use layout::Layout;
+use median::{median7_rows, Median7Scratch};
+use rayon::prelude::*;
+use std::ops::Range;
+use std::str::FromStr;
+
+/// The interpolation method.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Method {
+    /// The paper's steps 1-5 (ratio restore of colour from P).
+    #[default]
+    Paper,
+    /// Kumar et al. 2009: bilinear colour, no ratio restore.
+    Bilinear,
+}
+
+impl FromStr for Method {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "paper" => Ok(Method::Paper),
+            "bilinear" => Ok(Method::Bilinear),
+            _ => Err(format!("unknown method {s:?}; expected paper or bilinear")),
+        }
+    }
+}
+
+/// The denoiser (paper step 3).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Denoise {
+    /// Clamp each raw sample to the range of its nearest same-colour neighbours: removes
+    /// impulses (hot and dead pixels, salt-and-pepper) and keeps fine detail.
+    #[default]
+    Impulse,
+    /// The paper's exact 7x7 median of each interpolated plane.
+    Median7,
+    /// No denoising.
+    None,
+}
+
+impl FromStr for Denoise {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "impulse" | "default" => Ok(Denoise::Impulse),
+            "median7" => Ok(Denoise::Median7),
+            "none" => Ok(Denoise::None),
+            _ => Err(format!("unknown denoise {s:?}; expected impulse (the default), median7 or none")),
+        }
+    }
+}
+
+/// Settings of a [`Demosaicer`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DemosaicConfig {
+    pub method: Method,
+    pub denoise: Denoise,
+    /// Kernels' instruction set; [`Isa::Scalar`] runs the per-pixel reference kernels.
+    pub isa: Isa,
+    /// Worker threads: 1 runs serially on the caller's thread (no allocation at all per frame);
+    /// more runs row bands on a rayon pool owned by the demosaicer.
+    pub threads: usize,
+    /// Below this many DN, `P_c,low` is dark noise and the ratio restore is skipped (model.md:
+    /// "guard the division"). 2 DN is about the read noise of a 12-bit machine-vision sensor.
+    pub ratio_floor: u16,
+}
+
+impl Default for DemosaicConfig {
+    fn default() -> Self {
+        DemosaicConfig {
+            method: Method::Paper,
+            denoise: Denoise::Impulse,
+            isa: Isa::detect(),
+            threads: 1,
+            ratio_floor: 2,
+        }
+    }
+}
+
+/// One worker's share: a range of output rows and its scratch.
+struct Band {
+    rows: Range<usize>,
+    impulse: ImpulseScratch,
+    interp: InterpScratch,
+    median: Median7Scratch,
+    p_c_low: Vec<u16>,
+}
+
+/// Rows per band when running in parallel: bands of about 32 rows keep a band's working set in
+/// L2 and give rayon enough pieces to balance two to eight cores.
+const BAND_ROWS: usize = 32;
+
+/// The demosaic stage, sized for one geometry and tile, owning all of its scratch.
+pub struct Demosaicer {
+    width: usize,
+    height: usize,
+    config: DemosaicConfig,
+    layout: Layout,
+    phases: ClassRows,
+    impulse: ImpulseRows,
+    /// The black-subtracted, impulse-filtered mosaic.
+    raw: Plane<u16>,
+    /// Interpolated planes before the median (only with [`Denoise::Median7`]).
+    pre_median: Option<Rgbp<u16>>,
+    bands: Vec<Band>,
+    pool: Option<rayon::ThreadPool>,
+}
+
+impl Demosaicer {
+    /// Builds a demosaicer for `width x height` mosaics with tile `cfa`. The size must be a whole
+    /// number of tiles; an unsupported `config.isa` is an error.
+    pub fn new(
+        width: usize,
+        height: usize,
+        cfa: CfaTile,
+        config: DemosaicConfig,
+    ) -> Result<Demosaicer, PipelineError> {
+        let n = cfa.size();
+        if width == 0 || height == 0 {
+            return Err(PipelineError::geometry("size", format!("{width}x{height} is empty")));
+        }
+        if width % n != 0 || height % n != 0 {
+            return Err(PipelineError::geometry(
+                "size",
+                format!(
+                    "{width}x{height} is not a whole number of {n}x{n} CFA tiles \
+                     (both sides must be multiples of {n})"
+                ),
+            ));
+        }
+        if !config.isa.is_supported() {
+            return Err(PipelineError::value(
+                "isa",
+                format!("{} is not supported by this CPU", config.isa),
+            ));
+        }
+        let threads = config.threads.max(1);
+        let layout = Layout::new(cfa)?;
+        let band_rows = if threads == 1 { height } else { BAND_ROWS.min(height) };
+        let bands = (0..height)
+            .step_by(band_rows)
+            .map(|y0| Band {
+                rows: y0..(y0 + band_rows).min(height),
+                impulse: ImpulseScratch::new(width),
+                interp: InterpScratch::new(width, layout.max_reach()),
+                median: Median7Scratch::new(width),
+                p_c_low: vec![0; band_rows * width],
+            })
+            .collect();
+        let pool = if threads > 1 {
+            Some(
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .thread_name(|i| format!("mesopic-demosaic-{i}"))
+                    .build()
+                    .map_err(|e| PipelineError::value("threads", e.to_string()))?,
+            )
+        } else {
+            None
+        };
+        Ok(Demosaicer {
+            width,
+            height,
+            config: DemosaicConfig { threads, ..config },
+            phases: ClassRows::new(&layout, width, height),
+            impulse: ImpulseRows::new(&layout, width),
+            layout,
+            raw: Plane::new(width, height),
+            pre_median: (config.denoise == Denoise::Median7).then(|| Rgbp::new(width, height)),
+            bands,
+            pool,
+        })
+    }
+
+    /// The settings in force.
+    pub fn config(&self) -> &DemosaicConfig {
+        &self.config
+    }
+
+    /// Demosaics `mosaic` into `out` (R, G, B, P planes of the same size, DN above black).
+    /// Samples above the white level count as saturated (white).
+    pub fn process(&mut self, mosaic: &MosaicView, out: &mut Rgbp<u16>) -> Result<(), PipelineError> {
+        if (mosaic.width(), mosaic.height()) != (self.width, self.height) {
+            return Err(PipelineError::geometry(
+                "mosaic",
+                format!(
+                    "{}x{}, but this demosaicer was made for {}x{}",
+                    mosaic.width(),
+                    mosaic.height(),
+                    self.width,
+                    self.height
+                ),
+            ));
+        }
+        if (out.width(), out.height()) != (self.width, self.height) {
+            return Err(PipelineError::geometry(
+                "output",
+                format!("{}x{} planes for a {}x{} mosaic", out.width(), out.height(), self.width, self.height),
+            ));
+        }
+        match self.pool.take() {
+            Some(pool) => {
+                pool.install(|| self.run(mosaic, out, true));
+                self.pool = Some(pool);
+            }
+            None => self.run(mosaic, out, false),
+        }
+        Ok(())
+    }
+
+    fn run(&mut self, mosaic: &MosaicView, out: &mut Rgbp<u16>, parallel: bool) {
+        let Demosaicer { width: w, config, layout, phases, impulse, raw, pre_median, bands, .. } =
+            self;
+        let (w, cfg) = (*w, *config);
+        let max = mosaic.white_level() - mosaic.black_level();
+        let filter = cfg.denoise == Denoise::Impulse;
+
+        // Stage 1: black level, white cap and (default) the impulse filter, on the mosaic.
+        for_bands(parallel, bands, raw.data_mut(), w, |band, rows| {
+            impulse_rows(cfg.isa, mosaic, layout, impulse, filter, band.rows.clone(), rows, &mut band.impulse)
+        });
+
+        // Stage 2: P_high (own sites kept) and C_low of each colour, into the output planes or,
+        // when a median follows, into the pre-median planes.
+        {
+            let interp_target = match pre_median.as_mut() {
+                Some(pre) => pre,
+                None => &mut *out,
+            };
+            for c in Channel::ALL {
+                let plane = interp_target.plane_mut(c).data_mut();
+                for_bands(parallel, bands, plane, w, |band, rows| {
+                    let keep = c == Channel::P;
+                    let r = band.rows.clone();
+                    normconv_rows(cfg.isa, layout, phases, c, raw, r, keep, rows, &mut band.interp)
+                });
+            }
+        }
+
+        // Stage 3 (median7): the paper's 7x7 median of each interpolated plane.
+        if let Some(pre) = pre_median.as_ref() {
+            for c in Channel::ALL {
+                let src = pre.plane(c);
+                for_bands(parallel, bands, out.plane_mut(c).data_mut(), w, |band, rows| {
+                    median7_rows(cfg.isa, src, band.rows.clone(), rows, &mut band.median)
+                });
+            }
+        }
+
+        // Stages 4-5 (paper method): P_c,low from P_high at the c sites, then the ratio.
+        if cfg.method == Method::Paper {
+            let [r, g, b, p] = &mut out.planes;
+            let p: &Plane<u16> = p;
+            for (c, plane) in [(Channel::R, r), (Channel::G, g), (Channel::B, b)] {
+                for_bands(parallel, bands, plane.data_mut(), w, |band, rows| {
+                    let n = band.rows.len() * w;
+                    let pcl = &mut band.p_c_low[..n];
+                    normconv_rows(cfg.isa, layout, phases, c, p, band.rows.clone(), false, pcl, &mut band.interp);
+                    let p_rows = &p.data()[band.rows.start * w..band.rows.end * w];
+                    ratio::ratio_row(cfg.isa, p_rows, pcl, rows, cfg.ratio_floor, max);
+                });
+            }
+        }
+    }
+}
+
+/// Runs `f` on every band with that band's rows of `plane`, serially or on the current rayon
+/// pool. Bands cover the plane in order, so chunk `i` of `rows_of(band)` rows is band `i`'s.
+fn for_bands<F>(parallel: bool, bands: &mut [Band], plane: &mut [u16], width: usize, f: F)
+where
+    F: Fn(&mut Band, &mut [u16]) + Sync,
+{
+    let chunk = bands[0].rows.len() * width;
+    if parallel {
+        bands.par_iter_mut().zip(plane.par_chunks_mut(chunk)).for_each(|(b, rows)| f(b, rows));
+    } else {
+        bands.iter_mut().zip(plane.chunks_mut(chunk)).for_each(|(b, rows)| f(b, rows));
+    }
+}
+
+#[cfg(test)]
+mod tests;

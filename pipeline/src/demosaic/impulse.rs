@@ -1,0 +1,186 @@
+//! The default denoiser: an impulse (hot/cold pixel) filter on the raw mosaic, as camera
+//! pipelines run it. Each sample is clamped to the range of its nearest same-colour
+//! neighbours ([`Layout::neighbours`]): an isolated outlier is pulled back into its
+//! neighbourhood's range, while a fine line or an edge, which its neighbours share, passes
+//! unchanged. The same pass subtracts the black level and caps samples at the white level.
+
+use super::layout::Layout;
+use super::simd::multiversion;
+use crate::frame::MosaicView;
+use crate::isa::Isa;
+
+/// The reference: the filtered, black-subtracted sample at (x, y). Neighbours outside the
+/// image are left out; a sample with none is kept as it is.
+pub fn impulse_pixel(m: &MosaicView, layout: &Layout, filter: bool, x: usize, y: usize) -> u16 {
+    let white = m.white_level();
+    let v = m.row(y)[x].min(white);
+    let v = if filter {
+        let n = layout.n();
+        let (mut lo, mut hi, mut any) = (u16::MAX, 0u16, false);
+        for &(dx, dy) in &layout.neighbours[(y % n) * n + x % n] {
+            let (sx, sy) = (x as isize + dx as isize, y as isize + dy as isize);
+            if sx >= 0 && sy >= 0 && (sx as usize) < m.width() && (sy as usize) < m.height() {
+                let s = m.row(sy as usize)[sx as usize].min(white);
+                lo = lo.min(s);
+                hi = hi.max(s);
+                any = true;
+            }
+        }
+        if any {
+            v.clamp(lo, hi)
+        } else {
+            v
+        }
+    } else {
+        v
+    };
+    v.saturating_sub(m.black_level())
+}
+
+/// For each row phase, the distinct neighbour sets of its columns and which columns use each.
+pub struct ImpulseRows {
+    n: usize,
+    width: usize,
+    reach: usize,
+    /// Per row phase: (offsets, column select mask 0xFFFF/0 over the full width).
+    sets: Vec<Vec<(heapless::Vec<(i8, i8), 8>, Vec<u16>)>>,
+}
+
+impl ImpulseRows {
+    pub fn new(layout: &Layout, width: usize) -> Self {
+        let n = layout.n();
+        let mut reach = 0;
+        let mut sets = Vec::with_capacity(n);
+        for py in 0..n {
+            let mut row_sets: Vec<(heapless::Vec<(i8, i8), 8>, Vec<u16>)> = Vec::new();
+            for px in 0..n {
+                let offs = &layout.neighbours[py * n + px];
+                for &(dx, dy) in offs {
+                    reach = reach.max(dx.unsigned_abs() as usize).max(dy.unsigned_abs() as usize);
+                }
+                let idx = match row_sets.iter().position(|(o, _)| o == offs) {
+                    Some(i) => i,
+                    None => {
+                        row_sets.push((offs.clone(), vec![0; width]));
+                        row_sets.len() - 1
+                    }
+                };
+                for x in (px..width).step_by(n) {
+                    row_sets[idx].1[x] = 0xFFFF;
+                }
+            }
+            sets.push(row_sets);
+        }
+        ImpulseRows { n, width, reach, sets }
+    }
+}
+
+/// Scratch rows of one worker.
+pub struct ImpulseScratch {
+    lo: Vec<u16>,
+    hi: Vec<u16>,
+}
+
+impl ImpulseScratch {
+    pub fn new(width: usize) -> Self {
+        ImpulseScratch { lo: vec![0; width], hi: vec![0; width] }
+    }
+}
+
+multiversion! {
+    /// `lo = min(lo, nb)`, `hi = max(hi, nb)`, all capped at `white` first.
+    fn minmax_acc(lo: &mut [u16], hi: &mut [u16], nb: &[u16], white: u16) {
+        for ((l, h), &v) in lo.iter_mut().zip(hi.iter_mut()).zip(nb) {
+            let v = v.min(white);
+            *l = (*l).min(v);
+            *h = (*h).max(v);
+        }
+    }
+}
+
+multiversion! {
+    /// Where `sel` is set: `out = clamp(min(v, white), lo, hi) - black` (saturating).
+    fn clamp_select(
+        out: &mut [u16],
+        v: &[u16],
+        lo: &[u16],
+        hi: &[u16],
+        sel: &[u16],
+        white: u16,
+        black: u16,
+    ) {
+        for ((((o, &v), &l), &h), &s) in out.iter_mut().zip(v).zip(lo).zip(hi).zip(sel) {
+            let c = v.min(white).max(l).min(h).saturating_sub(black);
+            *o = (c & s) | (*o & !s);
+        }
+    }
+}
+
+multiversion! {
+    /// No filter: `out = min(v, white) - black` (saturating).
+    fn black_row(out: &mut [u16], v: &[u16], white: u16, black: u16) {
+        for (o, &v) in out.iter_mut().zip(v) {
+            *o = v.min(white).saturating_sub(black);
+        }
+    }
+}
+
+/// Filters (or, with `filter == false`, only black-subtracts) `rows` of the mosaic into `out`.
+pub fn impulse_rows(
+    isa: Isa,
+    m: &MosaicView,
+    layout: &Layout,
+    table: &ImpulseRows,
+    filter: bool,
+    rows: std::ops::Range<usize>,
+    out: &mut [u16],
+    scratch: &mut ImpulseScratch,
+) {
+    let (w, h) = (m.width(), m.height());
+    debug_assert_eq!(table.width, w);
+    let (white, black) = (m.white_level(), m.black_level());
+    let r = table.reach;
+    for y in rows.clone() {
+        let orow = &mut out[(y - rows.start) * w..(y - rows.start + 1) * w];
+        if isa == Isa::Scalar {
+            for (x, o) in orow.iter_mut().enumerate() {
+                *o = impulse_pixel(m, layout, filter, x, y);
+            }
+            continue;
+        }
+        if !filter {
+            black_row(isa, orow, m.row(y), white, black);
+            continue;
+        }
+        if y < r || y + r >= h || w <= 2 * r {
+            for (x, o) in orow.iter_mut().enumerate() {
+                *o = impulse_pixel(m, layout, filter, x, y);
+            }
+            continue;
+        }
+        let span = r..w - r;
+        for (offs, sel) in &table.sets[y % table.n] {
+            let (lo, hi) = (&mut scratch.lo[span.clone()], &mut scratch.hi[span.clone()]);
+            lo.fill(u16::MAX);
+            hi.fill(0);
+            for &(dx, dy) in offs {
+                let sy = (y as isize + dy as isize) as usize;
+                let x0 = (span.start as isize + dx as isize) as usize;
+                minmax_acc(isa, lo, hi, &m.row(sy)[x0..x0 + span.len()], white);
+            }
+            clamp_select(
+                isa,
+                &mut orow[span.clone()],
+                &m.row(y)[span.clone()],
+                lo,
+                hi,
+                &sel[span.clone()],
+                white,
+                black,
+            );
+        }
+        for x in (0..r).chain(w - r..w) {
+            orow[x] = impulse_pixel(m, layout, filter, x, y);
+        }
+    }
+}

@@ -1,0 +1,362 @@
+//! Normalised convolution, the paper's `b(m_s(I))`: `sum(k * masked) / sum(k * mask)` with the
+//! separable integer tent of the class (see [`Layout`]), on u16 samples with u32 sums and a
+//! fixed-point reciprocal, so the result is the same on every CPU.
+//!
+//! At the image border the same formula runs with clamped coordinates (never reading outside
+//! the plane); where a clamped window holds no sample of the class, the nearest sample is used.
+//! The fast path runs two vectorised passes per row (horizontal tent into a ring of rows; then
+//! vertical tent, normalise and keep-own-sites in one pass) over the full width: the border's
+//! clamped windows only change the normalisation sum, which is precomputed per column for the
+//! top and bottom rows and per tile phase inside ([`ClassRows`]). [`Isa::Scalar`] runs the
+//! per-pixel reference [`normconv_pixel`].
+
+use super::layout::{normalise_f32, recip_of, Layout, Tent};
+use super::simd::multiversion;
+use crate::cfa::{CfaTile, Channel};
+use crate::isa::Isa;
+use crate::planes::Plane;
+use std::ops::Range;
+
+/// The reference: normalised convolution of the `c` sites of `src` at (x, y).
+pub fn normconv_pixel(src: &Plane<u16>, tile: &CfaTile, c: Channel, tent: Tent, x: usize, y: usize) -> u16 {
+    let (num, den) = window_sums(Some(src), src.width(), src.height(), tile, c, tent, x, y);
+    if den == 0 {
+        return nearest_sample(src, tile, c, x, y);
+    }
+    normalise_f32(num, recip_of(den))
+}
+
+/// `(sum k * sample, sum k)` over the `c` sites of the clamped window at (x, y); with `src`
+/// `None` only the weight sum (the normalisation) is computed.
+#[allow(clippy::too_many_arguments)]
+fn window_sums(
+    src: Option<&Plane<u16>>,
+    width: usize,
+    height: usize,
+    tile: &CfaTile,
+    c: Channel,
+    tent: Tent,
+    x: usize,
+    y: usize,
+) -> (u32, u32) {
+    let (w, h) = (width as isize, height as isize);
+    let r = tent.reach();
+    let (mut num, mut den) = (0u32, 0u32);
+    for dy in -r..=r {
+        let sy = (y as isize + dy).clamp(0, h - 1) as usize;
+        for dx in -r..=r {
+            let sx = (x as isize + dx).clamp(0, w - 1) as usize;
+            if tile.channel_at(sx, sy) == c {
+                let k = tent.weight(dx) * tent.weight(dy);
+                if let Some(src) = src {
+                    num += k * src.row(sy)[sx] as u32;
+                }
+                den += k;
+            }
+        }
+    }
+    (num, den)
+}
+
+/// The value of the nearest `c` site (growing square rings), for border pixels whose clamped
+/// window holds none; 0 if the plane has no such site at all.
+fn nearest_sample(src: &Plane<u16>, tile: &CfaTile, c: Channel, x: usize, y: usize) -> u16 {
+    let (w, h) = (src.width() as isize, src.height() as isize);
+    for ring in 1..w.max(h) {
+        for dy in -ring..=ring {
+            for dx in -ring..=ring {
+                if dx.abs() != ring && dy.abs() != ring {
+                    continue;
+                }
+                let (sx, sy) = (x as isize + dx, y as isize + dy);
+                if (0..w).contains(&sx)
+                    && (0..h).contains(&sy)
+                    && tile.channel_at(sx as usize, sy as usize) == c
+                {
+                    return src.row(sy as usize)[sx as usize];
+                }
+            }
+        }
+    }
+    0
+}
+
+/// Per-worker scratch of the fast kernel, sized once: a ring of horizontal tent sums, one row
+/// per source row of the current vertical window.
+pub struct InterpScratch {
+    ring: usize,
+    hsum: Vec<u32>,
+}
+
+impl InterpScratch {
+    /// Scratch for rows of `width` and tents of up to `max_reach`.
+    pub fn new(width: usize, max_reach: usize) -> Self {
+        let ring = 2 * max_reach + 1;
+        InterpScratch { ring, hsum: vec![0; ring * width] }
+    }
+}
+
+/// Largest tent reach with a vectorised kernel (reach 1-3: radius 2-4, every 2x2 and 4x4 tile
+/// with at least one site per class and tile); sparser classes run the per-pixel reference.
+const MAX_FAST_REACH: usize = 3;
+
+/// Plane-wide tables of one channel class, made once per geometry: the class mask of each row
+/// phase (0xFFFF at sites, 0 elsewhere) and the reciprocal normalisation of every column for
+/// the `reach` top rows, the `reach` bottom rows and each interior row phase.
+struct ClassTable {
+    mask: Vec<u16>,
+    recip: Vec<f32>,
+    /// Per recip row: columns whose clamped window holds no site (use the nearest sample).
+    empty: Vec<Vec<usize>>,
+}
+
+/// The [`ClassTable`]s of all four channels for one geometry.
+pub struct ClassRows {
+    n: usize,
+    width: usize,
+    height: usize,
+    classes: [ClassTable; 4],
+}
+
+impl ClassRows {
+    pub fn new(layout: &Layout, width: usize, height: usize) -> Self {
+        let n = layout.n();
+        let classes = Channel::ALL.map(|c| {
+            let tent = layout.tents[c.index()];
+            let r = tent.reach() as usize;
+            let mut mask = vec![0u16; n * width];
+            for py in 0..n {
+                for x in 0..width {
+                    if layout.tile.channel_at(x, py) == c {
+                        mask[py * width + x] = 0xFFFF;
+                    }
+                }
+            }
+            let keys = 2 * r + n;
+            let mut recip = vec![0f32; keys * width];
+            let mut empty = vec![Vec::new(); keys];
+            for key in 0..keys {
+                // A row this key stands for (interior phases: any interior row of that phase).
+                let y = if key < r {
+                    Some(key)
+                } else if key < 2 * r {
+                    height.checked_sub(2 * r - key)
+                } else {
+                    (r..height.saturating_sub(r)).find(|y| y % n == key - 2 * r)
+                };
+                let Some(y) = y.filter(|&y| y < height) else { continue };
+                for x in 0..width {
+                    let (_, den) = window_sums(None, width, height, &layout.tile, c, tent, x, y);
+                    if den == 0 {
+                        empty[key].push(x);
+                    } else {
+                        recip[key * width + x] = recip_of(den);
+                    }
+                }
+            }
+            ClassTable { mask, recip, empty }
+        });
+        ClassRows { n, width, height, classes }
+    }
+    fn mask(&self, c: Channel, y: usize) -> &[u16] {
+        let base = (y % self.n) * self.width;
+        &self.classes[c.index()].mask[base..base + self.width]
+    }
+    /// The recip row index for output row y of a class with tent reach r.
+    fn key(&self, r: usize, y: usize) -> usize {
+        if y < r {
+            y
+        } else if y + r >= self.height {
+            2 * r - (self.height - y)
+        } else {
+            2 * r + y % self.n
+        }
+    }
+    fn recip(&self, c: Channel, key: usize) -> &[f32] {
+        &self.classes[c.index()].recip[key * self.width..(key + 1) * self.width]
+    }
+    fn empty(&self, c: Channel, key: usize) -> &[usize] {
+        &self.classes[c.index()].empty[key]
+    }
+}
+
+/// Lanes per block: 16 u16 fill one AVX2 register, two SSE/NEON registers. Fixed-size blocks
+/// keep the accumulators in vector registers (a plain sliding-window loop is turned into a
+/// scalar recurrence by the optimiser instead).
+const L: usize = 16;
+
+/// One pass: `out[x] = sum_d (R + 1 - |d|) * m[clamp(x + d - R)]` with `m = src & mask`.
+#[inline(always)]
+fn hsum_fixed<const R: usize>(src: &[u16], mask: &[u16], out: &mut [u32]) {
+    let w = src.len();
+    let n = w - 2 * R;
+    let mut x = 0;
+    while x + L <= n {
+        let mut acc = [0u32; L];
+        for d in 0..=2 * R {
+            let k = (R + 1 - d.abs_diff(R)) as u32;
+            let sv: &[u16; L] = src[x + d..x + d + L].try_into().unwrap();
+            let mv: &[u16; L] = mask[x + d..x + d + L].try_into().unwrap();
+            for i in 0..L {
+                acc[i] += k * (sv[i] & mv[i]) as u32;
+            }
+        }
+        out[R + x..R + x + L].copy_from_slice(&acc);
+        x += L;
+    }
+    // The rest of the interior, then the clamped border columns.
+    for xo in (R + x..w - R).chain(0..R).chain(w - R..w) {
+        let mut a = 0u32;
+        for d in 0..=2 * R {
+            let k = (R + 1 - d.abs_diff(R)) as u32;
+            let sx = (xo + d).saturating_sub(R).min(w - 1);
+            a += k * (src[sx] & mask[sx]) as u32;
+        }
+        out[xo] = a;
+    }
+}
+
+/// One pass over the row: the vertical tent over `rows` (2R+1 horizontal sums, top to
+/// bottom), normalised by `recip`, with the class's own samples kept where `mask & keep_all`.
+#[inline(always)]
+fn vfinish_fixed<const R: usize>(
+    rows: &[&[u32]],
+    recip: &[f32],
+    mask: &[u16],
+    keep_all: u16,
+    own: &[u16],
+    out: &mut [u16],
+) {
+    let w = out.len();
+    let rows: [&[u32]; 7] = std::array::from_fn(|i| if i <= 2 * R { &rows[i][..w] } else { &[][..] });
+    let pixel = |x: usize| {
+        let mut a = 0u32;
+        for (d, row) in rows.iter().enumerate().take(2 * R + 1) {
+            a += (R + 1 - d.abs_diff(R)) as u32 * row[x];
+        }
+        let q = normalise_f32(a, recip[x]);
+        let k = mask[x] & keep_all;
+        (q & !k) | (own[x] & k)
+    };
+    let mut x = 0;
+    while x + L <= w {
+        let mut acc = [0u32; L];
+        for (d, row) in rows.iter().enumerate().take(2 * R + 1) {
+            let k = (R + 1 - d.abs_diff(R)) as u32;
+            let rv: &[u32; L] = row[x..x + L].try_into().unwrap();
+            for i in 0..L {
+                acc[i] += k * rv[i];
+            }
+        }
+        let rc: &[f32; L] = recip[x..x + L].try_into().unwrap();
+        let mk: &[u16; L] = mask[x..x + L].try_into().unwrap();
+        let ow: &[u16; L] = own[x..x + L].try_into().unwrap();
+        let o: &mut [u16; L] = (&mut out[x..x + L]).try_into().unwrap();
+        for i in 0..L {
+            let q = normalise_f32(acc[i], rc[i]);
+            let k = mk[i] & keep_all;
+            o[i] = (q & !k) | (ow[i] & k);
+        }
+        x += L;
+    }
+    for (x, o) in out.iter_mut().enumerate().skip(x) {
+        *o = pixel(x);
+    }
+}
+
+multiversion! {
+    fn hsum_r1(src: &[u16], mask: &[u16], out: &mut [u32]) { hsum_fixed::<1>(src, mask, out) }
+}
+multiversion! {
+    fn hsum_r2(src: &[u16], mask: &[u16], out: &mut [u32]) { hsum_fixed::<2>(src, mask, out) }
+}
+multiversion! {
+    fn hsum_r3(src: &[u16], mask: &[u16], out: &mut [u32]) { hsum_fixed::<3>(src, mask, out) }
+}
+multiversion! {
+    fn vfinish_r1(rows: &[&[u32]], recip: &[f32], mask: &[u16], keep_all: u16, own: &[u16], out: &mut [u16]) {
+        vfinish_fixed::<1>(rows, recip, mask, keep_all, own, out)
+    }
+}
+multiversion! {
+    fn vfinish_r2(rows: &[&[u32]], recip: &[f32], mask: &[u16], keep_all: u16, own: &[u16], out: &mut [u16]) {
+        vfinish_fixed::<2>(rows, recip, mask, keep_all, own, out)
+    }
+}
+multiversion! {
+    fn vfinish_r3(rows: &[&[u32]], recip: &[f32], mask: &[u16], keep_all: u16, own: &[u16], out: &mut [u16]) {
+        vfinish_fixed::<3>(rows, recip, mask, keep_all, own, out)
+    }
+}
+
+/// Interpolates class `c` of `src` for output `rows` into `out` (those rows, row-major).
+/// With `keep_sites`, the class's own sites keep their sample (P_highres); otherwise every
+/// pixel is the normalised convolution (C_lowres, P_c,lowres).
+#[allow(clippy::too_many_arguments)]
+pub fn normconv_rows(
+    isa: Isa,
+    layout: &Layout,
+    table: &ClassRows,
+    c: Channel,
+    src: &Plane<u16>,
+    rows: Range<usize>,
+    keep_sites: bool,
+    out: &mut [u16],
+    scratch: &mut InterpScratch,
+) {
+    let (w, h) = (src.width(), src.height());
+    let tile = &layout.tile;
+    let tent = layout.tents[c.index()];
+    let r = tent.reach() as usize;
+    let pixel = |x: usize, y: usize| {
+        if keep_sites && tile.channel_at(x, y) == c {
+            src.row(y)[x]
+        } else {
+            normconv_pixel(src, tile, c, tent, x, y)
+        }
+    };
+    let ring = scratch.ring;
+    let fast = isa != Isa::Scalar && w > 2 * r && (1..=MAX_FAST_REACH).contains(&r) && r <= ring / 2;
+    if !fast {
+        for y in rows.clone() {
+            let orow = &mut out[(y - rows.start) * w..(y - rows.start + 1) * w];
+            for (x, o) in orow.iter_mut().enumerate() {
+                *o = pixel(x, y);
+            }
+        }
+        return;
+    }
+    let keep_all = if keep_sites { 0xFFFF } else { 0 };
+    // The next source row whose horizontal sums go into the ring.
+    let mut next = rows.start.saturating_sub(r);
+    for y in rows.clone() {
+        while next <= (y + r).min(h - 1) {
+            let slot = next % ring;
+            let hrow = &mut scratch.hsum[slot * w..(slot + 1) * w];
+            let (s, m) = (src.row(next), table.mask(c, next));
+            match r {
+                1 => hsum_r1(isa, s, m, hrow),
+                2 => hsum_r2(isa, s, m, hrow),
+                _ => hsum_r3(isa, s, m, hrow),
+            }
+            next += 1;
+        }
+        let mut window: [&[u32]; 7] = [&[]; 7];
+        for (i, slot) in window.iter_mut().enumerate().take(2 * r + 1) {
+            let sy = (y + i).saturating_sub(r).min(h - 1);
+            let at = (sy % ring) * w;
+            *slot = &scratch.hsum[at..at + w];
+        }
+        let key = table.key(r, y);
+        let (recip, mask, own) = (table.recip(c, key), table.mask(c, y), src.row(y));
+        let orow = &mut out[(y - rows.start) * w..(y - rows.start + 1) * w];
+        match r {
+            1 => vfinish_r1(isa, &window[..3], recip, mask, keep_all, own, orow),
+            2 => vfinish_r2(isa, &window[..5], recip, mask, keep_all, own, orow),
+            _ => vfinish_r3(isa, &window[..7], recip, mask, keep_all, own, orow),
+        }
+        for &x in table.empty(c, key) {
+            orow[x] = pixel(x, y);
+        }
+    }
+}

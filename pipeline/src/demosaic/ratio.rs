@@ -1,0 +1,47 @@
+//! The paper's step 5: restore the colour planes' high frequencies from the panchromatic plane,
+//! `C_high = P_high / P_c,low * C_low`, per pixel.
+//!
+//! In f32 with one rounding rule (IEEE multiply and divide are correctly rounded on every CPU
+//! this runs on, and Rust never fuses them), so the result is bit-identical on x86_64 and
+//! aarch64 and between the scalar and vectorised rows. Where `P_c,low` is below the floor (dark
+//! noise), the ratio means nothing and `C_low` is kept.
+
+use super::simd::multiversion;
+
+/// One pixel: the reference and the definition the row kernel follows.
+#[inline(always)]
+pub fn ratio_pixel(p_high: u16, p_c_low: u16, c_low: u16, floor: u16, max: u16) -> u16 {
+    // Branch-free so the row loop vectorises: divide by at least 1, then select.
+    let v = ((p_high as f32 * c_low as f32) / p_c_low.max(1) as f32 + 0.5).min(max as f32);
+    // SAFETY: v is in [0.5, 65535] (non-negative operands, a divisor of at least 1, capped at
+    // `max`), so truncation to i32 is defined; the unchecked form lets the loop vectorise.
+    let restored = unsafe { v.to_int_unchecked::<i32>() } as u16;
+    if p_c_low < floor.max(1) {
+        c_low
+    } else {
+        restored
+    }
+}
+
+multiversion! {
+    /// `c[x] = ratio_pixel(p[x], pcl[x], c[x])` over a row, in place.
+    pub fn ratio_row(p: &[u16], pcl: &[u16], c: &mut [u16], floor: u16, max: u16) {
+        for ((c, &p), &q) in c.iter_mut().zip(p).zip(pcl) {
+            *c = ratio_pixel(p, q, *c, floor, max);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn flat_ratio_is_identity_and_edges_scale() {
+        assert_eq!(ratio_pixel(1000, 1000, 321, 2, 4095), 321);
+        assert_eq!(ratio_pixel(2000, 1000, 321, 2, 4095), 642);
+        assert_eq!(ratio_pixel(4000, 1000, 2000, 2, 4095), 4095, "capped at the maximum");
+        assert_eq!(ratio_pixel(50, 1, 77, 2, 4095), 77, "below the floor: C_low kept");
+        assert_eq!(ratio_pixel(0, 0, 77, 0, 4095), 77, "never divides by zero");
+    }
+}
