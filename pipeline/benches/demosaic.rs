@@ -20,7 +20,9 @@ fn mosaic(w: usize, h: usize) -> Vec<u16> {
 }
 
 fn bench(c: &mut Criterion) {
-    let threads_all = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    let threads_all = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1);
     let mut group = c.benchmark_group("demosaic");
     group.sample_size(20);
     for (w, h) in [(1320usize, 736usize), (1920, 1080)] {
@@ -29,7 +31,11 @@ fn bench(c: &mut Criterion) {
         group.throughput(Throughput::Elements((w * h) as u64));
         for denoise in [Denoise::Impulse, Denoise::Median7] {
             for threads in [1, threads_all] {
-                let cfg = DemosaicConfig { denoise, threads, ..Default::default() };
+                let cfg = DemosaicConfig {
+                    denoise,
+                    threads,
+                    ..Default::default()
+                };
                 let mut d = Demosaicer::new(w, h, CfaTile::default(), cfg).unwrap();
                 let mut out = Rgbp::new(w, h);
                 let id = BenchmarkId::new(format!("{denoise:?}/{threads}t"), format!("{w}x{h}"));

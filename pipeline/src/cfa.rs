@@ -90,8 +90,10 @@ impl CfaTile {
             }
             return Ok(CfaTile { size: 4, sites });
         }
-        let letters: Vec<char> =
-            upper.chars().filter(|c| !matches!(c, '/' | ',' | '_' | ' ')).collect();
+        let letters: Vec<char> = upper
+            .chars()
+            .filter(|c| !matches!(c, '/' | ',' | '_' | ' '))
+            .collect();
         let size = match letters.len() {
             16 => 4,
             4 => 2,
@@ -138,7 +140,10 @@ impl CfaTile {
 
     /// How many sites of channel `c` one tile holds.
     pub fn count(&self, c: Channel) -> usize {
-        self.sites[..self.size * self.size].iter().filter(|&&s| s == c).count()
+        self.sites[..self.size * self.size]
+            .iter()
+            .filter(|&&s| s == c)
+            .count()
     }
 
     /// The PFNC name if this tile is one of the built-in phases.
@@ -177,8 +182,14 @@ mod tests {
 
     #[test]
     fn pfnc_phases_match_the_model_notes() {
-        assert_eq!(CfaTile::parse("SCF1WBWG").unwrap().to_string(), "PBPG/BPGP/PGPR/GPRP");
-        assert_eq!(CfaTile::parse("SCF1WGWR").unwrap().to_string(), "PGPR/GPRP/PBPG/BPGP");
+        assert_eq!(
+            CfaTile::parse("SCF1WBWG").unwrap().to_string(),
+            "PBPG/BPGP/PGPR/GPRP"
+        );
+        assert_eq!(
+            CfaTile::parse("SCF1WGWR").unwrap().to_string(),
+            "PGPR/GPRP/PBPG/BPGP"
+        );
         assert_eq!(CfaTile::default().pfnc_name(), Some("SCF1WGWR"));
         for (name, _) in PFNC_PHASES {
             let t = CfaTile::parse(name).unwrap();

@@ -16,10 +16,16 @@ pub enum PipelineError {
 
 impl PipelineError {
     pub(crate) fn geometry(field: &'static str, detail: impl Into<String>) -> Self {
-        PipelineError::Geometry { field, detail: detail.into() }
+        PipelineError::Geometry {
+            field,
+            detail: detail.into(),
+        }
     }
     pub(crate) fn value(field: &'static str, detail: impl Into<String>) -> Self {
-        PipelineError::Value { field, detail: detail.into() }
+        PipelineError::Value {
+            field,
+            detail: detail.into(),
+        }
     }
 }
 

@@ -75,7 +75,15 @@ impl<'a> MosaicView<'a> {
                 format!("{black_level} must be below the white level {white_level}"),
             ));
         }
-        Ok(MosaicView { data, width, height, stride, bit_depth, black_level, white_level })
+        Ok(MosaicView {
+            data,
+            width,
+            height,
+            stride,
+            bit_depth,
+            black_level,
+            white_level,
+        })
     }
 
     /// A tightly packed mosaic (stride = width) with the full range of `bit_depth` bits and no
@@ -86,7 +94,11 @@ impl<'a> MosaicView<'a> {
         height: usize,
         bit_depth: u8,
     ) -> Result<Self, PipelineError> {
-        let white = if (1..=16).contains(&bit_depth) { ((1u32 << bit_depth) - 1) as u16 } else { 0 };
+        let white = if (1..=16).contains(&bit_depth) {
+            ((1u32 << bit_depth) - 1) as u16
+        } else {
+            0
+        };
         Self::new(data, width, height, width, bit_depth, 0, white)
     }
 
@@ -209,10 +221,30 @@ mod tests {
 
     #[test]
     fn metadata_rejects_zero_and_nan_exposure() {
-        let m = FrameMeta { sequence: 0, timestamp_ns: 0, exposure_s: 0.01, analogue_gain: 1.0 };
+        let m = FrameMeta {
+            sequence: 0,
+            timestamp_ns: 0,
+            exposure_s: 0.01,
+            analogue_gain: 1.0,
+        };
         assert!(m.validate().is_ok());
-        assert!(FrameMeta { exposure_s: 0.0, ..m }.validate().is_err());
-        assert!(FrameMeta { exposure_s: f64::NAN, ..m }.validate().is_err());
-        assert!(FrameMeta { analogue_gain: -1.0, ..m }.validate().is_err());
+        assert!(FrameMeta {
+            exposure_s: 0.0,
+            ..m
+        }
+        .validate()
+        .is_err());
+        assert!(FrameMeta {
+            exposure_s: f64::NAN,
+            ..m
+        }
+        .validate()
+        .is_err());
+        assert!(FrameMeta {
+            analogue_gain: -1.0,
+            ..m
+        }
+        .validate()
+        .is_err());
     }
 }

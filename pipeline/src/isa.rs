@@ -56,7 +56,9 @@ impl Isa {
 
     /// Every instruction set this CPU supports, scalar first (for tests and benchmarks).
     pub fn all_supported() -> impl Iterator<Item = Isa> {
-        [Isa::Scalar, Isa::Sse41, Isa::Avx2, Isa::Neon].into_iter().filter(|i| i.is_supported())
+        [Isa::Scalar, Isa::Sse41, Isa::Avx2, Isa::Neon]
+            .into_iter()
+            .filter(|i| i.is_supported())
     }
 
     /// The name used on the command line and in reports.
@@ -86,7 +88,10 @@ impl Isa {
         if isa.is_supported() {
             Ok(isa)
         } else {
-            Err(format!("instruction set {} is not supported by this CPU", isa.name()))
+            Err(format!(
+                "instruction set {} is not supported by this CPU",
+                isa.name()
+            ))
         }
     }
 }
@@ -113,6 +118,8 @@ mod tests {
         for isa in Isa::all_supported() {
             assert_eq!(Isa::parse(isa.name()), Ok(isa));
         }
-        assert!(Isa::parse("mmx").unwrap_err().contains("unknown instruction set"));
+        assert!(Isa::parse("mmx")
+            .unwrap_err()
+            .contains("unknown instruction set"));
     }
 }

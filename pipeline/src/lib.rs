@@ -13,12 +13,14 @@
 //! - bad input is an error value ([`error::PipelineError`]), never a panic.
 
 pub mod cfa;
+pub mod color;
 pub mod demosaic;
 pub mod error;
 pub mod frame;
 pub mod isa;
 pub mod model;
 pub mod planes;
+pub mod radiance;
 
 pub use cfa::{CfaTile, Channel};
 pub use error::PipelineError;

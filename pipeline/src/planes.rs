@@ -14,14 +14,22 @@ pub struct Plane<T> {
 impl<T: Copy + Default> Plane<T> {
     /// A plane of `width x height` default values (zeros).
     pub fn new(width: usize, height: usize) -> Self {
-        Plane { width, height, data: vec![T::default(); width * height] }
+        Plane {
+            width,
+            height,
+            data: vec![T::default(); width * height],
+        }
     }
 }
 
 impl<T> Plane<T> {
     /// Wraps existing data; `None` if its length is not `width * height`.
     pub fn from_vec(width: usize, height: usize, data: Vec<T>) -> Option<Self> {
-        (data.len() == width * height).then_some(Plane { width, height, data })
+        (data.len() == width * height).then_some(Plane {
+            width,
+            height,
+            data,
+        })
     }
     pub fn width(&self) -> usize {
         self.width
@@ -58,7 +66,9 @@ pub struct Rgbp<T> {
 impl<T: Copy + Default> Rgbp<T> {
     /// Four zeroed planes of `width x height`.
     pub fn new(width: usize, height: usize) -> Self {
-        Rgbp { planes: std::array::from_fn(|_| Plane::new(width, height)) }
+        Rgbp {
+            planes: std::array::from_fn(|_| Plane::new(width, height)),
+        }
     }
 }
 

@@ -1,2 +1,52 @@
 //! The `mesopic` command-line program.
-fn main() {}
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+mod io;
+
+mod cmd {
+    pub mod adaptation;
+    pub mod calibrate;
+    pub mod demosaic;
+    pub mod plot;
+}
+
+/// mesopic: what a viewer would see in the dark.
+#[derive(Debug, Parser)]
+#[command(name = "mesopic", version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Demosaic one raw RGBP still into four planes R, G, B, P (.exr or .tiff).
+    Demosaic(cmd::demosaic::DemosaicArgs),
+    /// Time course of adaptation after a uniform field steps from --from to --to.
+    Adaptation(cmd::adaptation::AdaptationArgs),
+    /// Charts of the paper's figures.
+    #[command(subcommand)]
+    Plot(cmd::plot::PlotCommand),
+    /// Calibration fits: spectral (A, M), response (Debevec & Malik), scale.
+    Calibrate(cmd::calibrate::CalibrateArgs),
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match &cli.command {
+        Command::Demosaic(a) => cmd::demosaic::run(a),
+        Command::Adaptation(a) => cmd::adaptation::run(a),
+        Command::Plot(p) => cmd::plot::run(p),
+        Command::Calibrate(c) => cmd::calibrate::run(c),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("mesopic: {e}");
+            ExitCode::from(e.exit_code())
+        }
+    }
+}

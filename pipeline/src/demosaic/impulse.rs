@@ -37,13 +37,16 @@ pub fn impulse_pixel(m: &MosaicView, layout: &Layout, filter: bool, x: usize, y:
     v.saturating_sub(m.black_level())
 }
 
+/// The offsets of one neighbour set, and which columns (0xFFFF/0 over the full width) use it.
+type NeighbourSet = (heapless::Vec<(i8, i8), 8>, Vec<u16>);
+
 /// For each row phase, the distinct neighbour sets of its columns and which columns use each.
 pub struct ImpulseRows {
     n: usize,
     width: usize,
     reach: usize,
     /// Per row phase: (offsets, column select mask 0xFFFF/0 over the full width).
-    sets: Vec<Vec<(heapless::Vec<(i8, i8), 8>, Vec<u16>)>>,
+    sets: Vec<Vec<NeighbourSet>>,
 }
 
 impl ImpulseRows {
@@ -52,11 +55,13 @@ impl ImpulseRows {
         let mut reach = 0;
         let mut sets = Vec::with_capacity(n);
         for py in 0..n {
-            let mut row_sets: Vec<(heapless::Vec<(i8, i8), 8>, Vec<u16>)> = Vec::new();
+            let mut row_sets: Vec<NeighbourSet> = Vec::new();
             for px in 0..n {
                 let offs = &layout.neighbours[py * n + px];
                 for &(dx, dy) in offs {
-                    reach = reach.max(dx.unsigned_abs() as usize).max(dy.unsigned_abs() as usize);
+                    reach = reach
+                        .max(dx.unsigned_abs() as usize)
+                        .max(dy.unsigned_abs() as usize);
                 }
                 let idx = match row_sets.iter().position(|(o, _)| o == offs) {
                     Some(i) => i,
@@ -71,7 +76,12 @@ impl ImpulseRows {
             }
             sets.push(row_sets);
         }
-        ImpulseRows { n, width, reach, sets }
+        ImpulseRows {
+            n,
+            width,
+            reach,
+            sets,
+        }
     }
 }
 
@@ -83,7 +93,10 @@ pub struct ImpulseScratch {
 
 impl ImpulseScratch {
     pub fn new(width: usize) -> Self {
-        ImpulseScratch { lo: vec![0; width], hi: vec![0; width] }
+        ImpulseScratch {
+            lo: vec![0; width],
+            hi: vec![0; width],
+        }
     }
 }
 
@@ -126,6 +139,7 @@ multiversion! {
 }
 
 /// Filters (or, with `filter == false`, only black-subtracts) `rows` of the mosaic into `out`.
+#[allow(clippy::too_many_arguments)]
 pub fn impulse_rows(
     isa: Isa,
     m: &MosaicView,

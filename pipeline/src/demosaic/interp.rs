@@ -18,7 +18,14 @@ use crate::planes::Plane;
 use std::ops::Range;
 
 /// The reference: normalised convolution of the `c` sites of `src` at (x, y).
-pub fn normconv_pixel(src: &Plane<u16>, tile: &CfaTile, c: Channel, tent: Tent, x: usize, y: usize) -> u16 {
+pub fn normconv_pixel(
+    src: &Plane<u16>,
+    tile: &CfaTile,
+    c: Channel,
+    tent: Tent,
+    x: usize,
+    y: usize,
+) -> u16 {
     let (num, den) = window_sums(Some(src), src.width(), src.height(), tile, c, tent, x, y);
     if den == 0 {
         return nearest_sample(src, tile, c, x, y);
@@ -92,7 +99,10 @@ impl InterpScratch {
     /// Scratch for rows of `width` and tents of up to `max_reach`.
     pub fn new(width: usize, max_reach: usize) -> Self {
         let ring = 2 * max_reach + 1;
-        InterpScratch { ring, hsum: vec![0; ring * width] }
+        InterpScratch {
+            ring,
+            hsum: vec![0; ring * width],
+        }
     }
 }
 
@@ -144,7 +154,9 @@ impl ClassRows {
                 } else {
                     (r..height.saturating_sub(r)).find(|y| y % n == key - 2 * r)
                 };
-                let Some(y) = y.filter(|&y| y < height) else { continue };
+                let Some(y) = y.filter(|&y| y < height) else {
+                    continue;
+                };
                 for x in 0..width {
                     let (_, den) = window_sums(None, width, height, &layout.tile, c, tent, x, y);
                     if den == 0 {
@@ -156,7 +168,12 @@ impl ClassRows {
             }
             ClassTable { mask, recip, empty }
         });
-        ClassRows { n, width, height, classes }
+        ClassRows {
+            n,
+            width,
+            height,
+            classes,
+        }
     }
     fn mask(&self, c: Channel, y: usize) -> &[u16] {
         let base = (y % self.n) * self.width;
@@ -228,7 +245,8 @@ fn vfinish_fixed<const R: usize>(
     out: &mut [u16],
 ) {
     let w = out.len();
-    let rows: [&[u32]; 7] = std::array::from_fn(|i| if i <= 2 * R { &rows[i][..w] } else { &[][..] });
+    let rows: [&[u32]; 7] =
+        std::array::from_fn(|i| if i <= 2 * R { &rows[i][..w] } else { &[][..] });
     let pixel = |x: usize| {
         let mut a = 0u32;
         for (d, row) in rows.iter().enumerate().take(2 * R + 1) {
@@ -316,7 +334,8 @@ pub fn normconv_rows(
         }
     };
     let ring = scratch.ring;
-    let fast = isa != Isa::Scalar && w > 2 * r && (1..=MAX_FAST_REACH).contains(&r) && r <= ring / 2;
+    let fast =
+        isa != Isa::Scalar && w > 2 * r && (1..=MAX_FAST_REACH).contains(&r) && r <= ring / 2;
     if !fast {
         for y in rows.clone() {
             let orow = &mut out[(y - rows.start) * w..(y - rows.start + 1) * w];

@@ -97,7 +97,12 @@ impl Layout {
                 heapless::Vec::new()
             }
         });
-        Ok(Layout { tile, tents, den, neighbours })
+        Ok(Layout {
+            tile,
+            tents,
+            den,
+            neighbours,
+        })
     }
 
     /// The tile's width and height.
@@ -107,7 +112,11 @@ impl Layout {
 
     /// The largest reach of any tent (rows of context a band needs above and below).
     pub fn max_reach(&self) -> usize {
-        self.tents.iter().map(|t| t.reach() as usize).max().unwrap_or(0)
+        self.tents
+            .iter()
+            .map(|t| t.reach() as usize)
+            .max()
+            .unwrap_or(0)
     }
 }
 

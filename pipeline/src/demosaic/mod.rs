@@ -77,7 +77,9 @@ impl FromStr for Denoise {
             "impulse" | "default" => Ok(Denoise::Impulse),
             "median7" => Ok(Denoise::Median7),
             "none" => Ok(Denoise::None),
-            _ => Err(format!("unknown denoise {s:?}; expected impulse (the default), median7 or none")),
+            _ => Err(format!(
+                "unknown denoise {s:?}; expected impulse (the default), median7 or none"
+            )),
         }
     }
 }
@@ -149,7 +151,10 @@ impl Demosaicer {
     ) -> Result<Demosaicer, PipelineError> {
         let n = cfa.size();
         if width == 0 || height == 0 {
-            return Err(PipelineError::geometry("size", format!("{width}x{height} is empty")));
+            return Err(PipelineError::geometry(
+                "size",
+                format!("{width}x{height} is empty"),
+            ));
         }
         if width % n != 0 || height % n != 0 {
             return Err(PipelineError::geometry(
@@ -168,7 +173,11 @@ impl Demosaicer {
         }
         let threads = config.threads.max(1);
         let layout = Layout::new(cfa)?;
-        let band_rows = if threads == 1 { height } else { BAND_ROWS.min(height) };
+        let band_rows = if threads == 1 {
+            height
+        } else {
+            BAND_ROWS.min(height)
+        };
         let bands = (0..height)
             .step_by(band_rows)
             .map(|y0| Band {
@@ -211,7 +220,11 @@ impl Demosaicer {
 
     /// Demosaics `mosaic` into `out` (R, G, B, P planes of the same size, DN above black).
     /// Samples above the white level count as saturated (white).
-    pub fn process(&mut self, mosaic: &MosaicView, out: &mut Rgbp<u16>) -> Result<(), PipelineError> {
+    pub fn process(
+        &mut self,
+        mosaic: &MosaicView,
+        out: &mut Rgbp<u16>,
+    ) -> Result<(), PipelineError> {
         if (mosaic.width(), mosaic.height()) != (self.width, self.height) {
             return Err(PipelineError::geometry(
                 "mosaic",
@@ -227,7 +240,13 @@ impl Demosaicer {
         if (out.width(), out.height()) != (self.width, self.height) {
             return Err(PipelineError::geometry(
                 "output",
-                format!("{}x{} planes for a {}x{} mosaic", out.width(), out.height(), self.width, self.height),
+                format!(
+                    "{}x{} planes for a {}x{} mosaic",
+                    out.width(),
+                    out.height(),
+                    self.width,
+                    self.height
+                ),
             ));
         }
         match self.pool.take() {
@@ -241,15 +260,33 @@ impl Demosaicer {
     }
 
     fn run(&mut self, mosaic: &MosaicView, out: &mut Rgbp<u16>, parallel: bool) {
-        let Demosaicer { width: w, config, layout, phases, impulse, raw, pre_median, bands, .. } =
-            self;
+        let Demosaicer {
+            width: w,
+            config,
+            layout,
+            phases,
+            impulse,
+            raw,
+            pre_median,
+            bands,
+            ..
+        } = self;
         let (w, cfg) = (*w, *config);
         let max = mosaic.white_level() - mosaic.black_level();
         let filter = cfg.denoise == Denoise::Impulse;
 
         // Stage 1: black level, white cap and (default) the impulse filter, on the mosaic.
         for_bands(parallel, bands, raw.data_mut(), w, |band, rows| {
-            impulse_rows(cfg.isa, mosaic, layout, impulse, filter, band.rows.clone(), rows, &mut band.impulse)
+            impulse_rows(
+                cfg.isa,
+                mosaic,
+                layout,
+                impulse,
+                filter,
+                band.rows.clone(),
+                rows,
+                &mut band.impulse,
+            )
         });
 
         // Stage 2: P_high (own sites kept) and C_low of each colour, into the output planes or,
@@ -264,7 +301,17 @@ impl Demosaicer {
                 for_bands(parallel, bands, plane, w, |band, rows| {
                     let keep = c == Channel::P;
                     let r = band.rows.clone();
-                    normconv_rows(cfg.isa, layout, phases, c, raw, r, keep, rows, &mut band.interp)
+                    normconv_rows(
+                        cfg.isa,
+                        layout,
+                        phases,
+                        c,
+                        raw,
+                        r,
+                        keep,
+                        rows,
+                        &mut band.interp,
+                    )
                 });
             }
         }
@@ -273,9 +320,15 @@ impl Demosaicer {
         if let Some(pre) = pre_median.as_ref() {
             for c in Channel::ALL {
                 let src = pre.plane(c);
-                for_bands(parallel, bands, out.plane_mut(c).data_mut(), w, |band, rows| {
-                    median7_rows(cfg.isa, src, band.rows.clone(), rows, &mut band.median)
-                });
+                for_bands(
+                    parallel,
+                    bands,
+                    out.plane_mut(c).data_mut(),
+                    w,
+                    |band, rows| {
+                        median7_rows(cfg.isa, src, band.rows.clone(), rows, &mut band.median)
+                    },
+                );
             }
         }
 
@@ -287,7 +340,17 @@ impl Demosaicer {
                 for_bands(parallel, bands, plane.data_mut(), w, |band, rows| {
                     let n = band.rows.len() * w;
                     let pcl = &mut band.p_c_low[..n];
-                    normconv_rows(cfg.isa, layout, phases, c, p, band.rows.clone(), false, pcl, &mut band.interp);
+                    normconv_rows(
+                        cfg.isa,
+                        layout,
+                        phases,
+                        c,
+                        p,
+                        band.rows.clone(),
+                        false,
+                        pcl,
+                        &mut band.interp,
+                    );
                     let p_rows = &p.data()[band.rows.start * w..band.rows.end * w];
                     ratio::ratio_row(cfg.isa, p_rows, pcl, rows, cfg.ratio_floor, max);
                 });
@@ -304,9 +367,15 @@ where
 {
     let chunk = bands[0].rows.len() * width;
     if parallel {
-        bands.par_iter_mut().zip(plane.par_chunks_mut(chunk)).for_each(|(b, rows)| f(b, rows));
+        bands
+            .par_iter_mut()
+            .zip(plane.par_chunks_mut(chunk))
+            .for_each(|(b, rows)| f(b, rows));
     } else {
-        bands.iter_mut().zip(plane.chunks_mut(chunk)).for_each(|(b, rows)| f(b, rows));
+        bands
+            .iter_mut()
+            .zip(plane.chunks_mut(chunk))
+            .for_each(|(b, rows)| f(b, rows));
     }
 }
 

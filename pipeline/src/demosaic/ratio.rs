@@ -40,8 +40,16 @@ mod tests {
     fn flat_ratio_is_identity_and_edges_scale() {
         assert_eq!(ratio_pixel(1000, 1000, 321, 2, 4095), 321);
         assert_eq!(ratio_pixel(2000, 1000, 321, 2, 4095), 642);
-        assert_eq!(ratio_pixel(4000, 1000, 2000, 2, 4095), 4095, "capped at the maximum");
-        assert_eq!(ratio_pixel(50, 1, 77, 2, 4095), 77, "below the floor: C_low kept");
+        assert_eq!(
+            ratio_pixel(4000, 1000, 2000, 2, 4095),
+            4095,
+            "capped at the maximum"
+        );
+        assert_eq!(
+            ratio_pixel(50, 1, 77, 2, 4095),
+            77,
+            "below the floor: C_low kept"
+        );
         assert_eq!(ratio_pixel(0, 0, 77, 0, 4095), 77, "never divides by zero");
     }
 }

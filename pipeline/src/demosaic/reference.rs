@@ -14,7 +14,11 @@ use crate::frame::MosaicView;
 use crate::planes::{Plane, Rgbp};
 
 /// Demosaics `mosaic` per pixel (allocating freely); `config.isa` and `threads` are ignored.
-pub fn demosaic(mosaic: &MosaicView, cfa: CfaTile, config: &DemosaicConfig) -> Result<Rgbp<u16>, PipelineError> {
+pub fn demosaic(
+    mosaic: &MosaicView,
+    cfa: CfaTile,
+    config: &DemosaicConfig,
+) -> Result<Rgbp<u16>, PipelineError> {
     let layout = Layout::new(cfa)?;
     let (w, h) = (mosaic.width(), mosaic.height());
     let filter = config.denoise == Denoise::Impulse;

@@ -25,7 +25,15 @@ const TILES: [&str; 5] = ["SCF1WGWR", "SCF1WBWG", "SCF1WGWB", "SCF1WRWG", "RGBP"
 const DENOISERS: [Denoise; 3] = [Denoise::Impulse, Denoise::Median7, Denoise::None];
 const METHODS: [Method; 2] = [Method::Paper, Method::Bilinear];
 
-fn run(w: usize, h: usize, data: &[u16], tile: CfaTile, cfg: DemosaicConfig, black: u16, white: u16) -> Rgbp<u16> {
+fn run(
+    w: usize,
+    h: usize,
+    data: &[u16],
+    tile: CfaTile,
+    cfg: DemosaicConfig,
+    black: u16,
+    white: u16,
+) -> Rgbp<u16> {
     let m = MosaicView::new(data, w, h, w, 12, black, white).unwrap();
     let mut d = Demosaicer::new(w, h, tile, cfg).unwrap();
     let mut out = Rgbp::new(w, h);
@@ -40,13 +48,20 @@ fn flat_fields_come_back_exactly_flat_for_every_phase_method_and_denoiser() {
         let tile = CfaTile::parse(name).unwrap();
         // A coloured flat field: each channel its own level.
         let levels = [900u16, 2100, 450, 3000];
-        let data: Vec<u16> =
-            (0..w * h).map(|i| levels[tile.channel_at(i % w, i / w).index()] + 64).collect();
+        let data: Vec<u16> = (0..w * h)
+            .map(|i| levels[tile.channel_at(i % w, i / w).index()] + 64)
+            .collect();
         for method in METHODS {
             for denoise in DENOISERS {
                 for isa in Isa::all_supported() {
                     for threads in [1, 2] {
-                        let cfg = DemosaicConfig { method, denoise, isa, threads, ..Default::default() };
+                        let cfg = DemosaicConfig {
+                            method,
+                            denoise,
+                            isa,
+                            threads,
+                            ..Default::default()
+                        };
                         let out = run(w, h, &data, tile, cfg, 64, 4095);
                         for c in Channel::ALL {
                             let want = levels[c.index()];
@@ -72,11 +87,19 @@ fn every_isa_equals_the_per_pixel_reference_on_random_mosaics() {
             let m = MosaicView::new(&data, w, h, w, 12, 100, 4000).unwrap();
             for method in METHODS {
                 for denoise in DENOISERS {
-                    let cfg = DemosaicConfig { method, denoise, ..Default::default() };
+                    let cfg = DemosaicConfig {
+                        method,
+                        denoise,
+                        ..Default::default()
+                    };
                     let want = reference::demosaic(&m, tile, &cfg).unwrap();
                     for isa in Isa::all_supported() {
                         for threads in [1, 2] {
-                            let cfg = DemosaicConfig { isa, threads, ..cfg };
+                            let cfg = DemosaicConfig {
+                                isa,
+                                threads,
+                                ..cfg
+                            };
                             let got = run(w, h, &data, tile, cfg, 100, 4000);
                             for c in Channel::ALL {
                                 let (g, r) = (got.plane(c).data(), want.plane(c).data());
@@ -104,17 +127,28 @@ fn outputs_stay_in_range_on_extreme_mosaics() {
     let patterns: Vec<Vec<u16>> = vec![
         vec![0; w * h],
         vec![4095; w * h],
-        (0..w * h).map(|i| if i % 2 == 0 { 4095 } else { 0 }).collect(),
+        (0..w * h)
+            .map(|i| if i % 2 == 0 { 4095 } else { 0 })
+            .collect(),
         (0..w * h).map(|_| rng.below(2) * 4095).collect(),
-        (0..w * h).map(|i| if i == w * 10 + 17 { 4095 } else { 0 }).collect(),
+        (0..w * h)
+            .map(|i| if i == w * 10 + 17 { 4095 } else { 0 })
+            .collect(),
     ];
     for data in &patterns {
         for method in METHODS {
             for denoise in DENOISERS {
-                let cfg = DemosaicConfig { method, denoise, ..Default::default() };
+                let cfg = DemosaicConfig {
+                    method,
+                    denoise,
+                    ..Default::default()
+                };
                 let out = run(w, h, data, tile, cfg, 0, 4095);
                 for c in Channel::ALL {
-                    assert!(out.plane(c).data().iter().all(|&v| v <= 4095), "{method:?} {denoise:?} {c:?}");
+                    assert!(
+                        out.plane(c).data().iter().all(|&v| v <= 4095),
+                        "{method:?} {denoise:?} {c:?}"
+                    );
                 }
             }
         }
@@ -127,8 +161,15 @@ fn a_single_hot_pixel_is_removed_by_both_denoisers_but_not_by_none() {
     let tile = CfaTile::default();
     let mut data = vec![500u16; w * h];
     data[16 * w + 16] = 4095; // a P site (x + y even)
-    for (denoise, removed) in [(Denoise::Impulse, true), (Denoise::Median7, true), (Denoise::None, false)] {
-        let cfg = DemosaicConfig { denoise, ..Default::default() };
+    for (denoise, removed) in [
+        (Denoise::Impulse, true),
+        (Denoise::Median7, true),
+        (Denoise::None, false),
+    ] {
+        let cfg = DemosaicConfig {
+            denoise,
+            ..Default::default()
+        };
         let out = run(w, h, &data, tile, cfg, 0, 4095);
         let p = out.plane(Channel::P).data();
         let max = *p.iter().max().unwrap();
@@ -139,14 +180,23 @@ fn a_single_hot_pixel_is_removed_by_both_denoisers_but_not_by_none() {
 #[test]
 fn bad_geometry_is_an_error_not_a_panic() {
     let tile = CfaTile::default();
-    let e = Demosaicer::new(30, 24, tile, DemosaicConfig::default()).err().unwrap();
-    assert!(e.to_string().contains("whole number of 4x4 CFA tiles"), "{e}");
+    let e = Demosaicer::new(30, 24, tile, DemosaicConfig::default())
+        .err()
+        .unwrap();
+    assert!(
+        e.to_string().contains("whole number of 4x4 CFA tiles"),
+        "{e}"
+    );
     assert!(Demosaicer::new(0, 0, tile, DemosaicConfig::default()).is_err());
     let mut d = Demosaicer::new(16, 16, tile, DemosaicConfig::default()).unwrap();
     let data = vec![0u16; 32 * 16];
     let m = MosaicView::packed(&data, 32, 16, 12).unwrap();
     let mut out = Rgbp::new(16, 16);
-    assert!(d.process(&m, &mut out).unwrap_err().to_string().contains("made for 16x16"));
+    assert!(d
+        .process(&m, &mut out)
+        .unwrap_err()
+        .to_string()
+        .contains("made for 16x16"));
 }
 
 /// FNV-1a over the output planes of a fixed mosaic: the same number on x86_64 and aarch64 (CI
@@ -159,7 +209,11 @@ fn fixed_demosaic_checksum_is_the_same_on_every_architecture() {
     let mut sums = Vec::new();
     for denoise in DENOISERS {
         for isa in Isa::all_supported() {
-            let cfg = DemosaicConfig { denoise, isa, ..Default::default() };
+            let cfg = DemosaicConfig {
+                denoise,
+                isa,
+                ..Default::default()
+            };
             let out = run(w, h, &data, CfaTile::default(), cfg, 64, 4095);
             let mut hash = 0xcbf2_9ce4_8422_2325u64;
             for c in Channel::ALL {

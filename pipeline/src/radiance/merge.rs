@@ -1,0 +1,633 @@
+//! The HDR merge (paper 3.3, model.md section 2): the exposures of an [`ExposureWindow`] become
+//! one radiance map, per pixel and channel
+//!
+//! ```text
+//! E = sum_k w(z_k) * lin(z_k) / (t_k * g_k)  /  sum_k w(z_k)
+//! ```
+//!
+//! with `z_k` the DN (black subtracted) in exposure `k`, `t_k` its exposure time, `g_k` its
+//! analogue gain, `lin` the channel's [`Response`] and `w` the triangle [`hat_weight`] (0 at black
+//! and at saturation). So a sample well exposed in only one frame gets exactly that frame's value.
+//!
+//! When every weight of a channel is 0 (no exposure measured it):
+//! - some exposure saturated it: the value is the tightest lower bound the data gives,
+//!   `lin(max_dn) / (t * g)` of the shortest saturated exposure, and the channel's bit
+//!   ([`saturation_bit`]) is set in the mask (bit `c` = channel `c` of R, G, B, P; a pixel with
+//!   any bit set is "saturated" for the end of the pipeline, which renders it white). That is a
+//!   channel saturated in every exposure, or (only when the bracket has gaps wider than the
+//!   sensor's range) black in the short ones and saturated in the long ones;
+//! - otherwise it was black in every exposure: the value is 0 and no bit is set.
+//!
+//! Speed: every frame's `1 / (t * g)` and saturation bound is computed once per merge. The
+//! inner loop runs over a 256-pixel chunk of a row, all exposures of a pixel at once for
+//! windows of 1-4 (sums in registers), with no branches (selects only), so it auto-vectorises;
+//! the weights are integers in f32 (exact), so `den == 0` exactly marks "no usable sample". A
+//! LUT channel gathers `lin(z)` in a separate loop first. The rare flagged pixels get their
+//! bound in a scalar pass after a vector scan. The same source is compiled for the baseline
+//! target ([`Isa::Scalar`], the reference) and with SSE4.1 / AVX2 enabled, selected by the
+//! merger's [`Isa`]; without `mul_add` they give the same bits. Row bands run in parallel (see
+//! `bands`). [`HdrMerger::merge_lmsr`] fuses the merge with the RGBP -> LMSR matrix per chunk,
+//! so the RGBP radiance never goes to memory.
+
+use crate::cfa::Channel;
+use crate::color::{self, transform_rows, Coeffs, ColorTransform};
+use crate::error::PipelineError;
+use crate::isa::Isa;
+use crate::planes::{Plane, Rgbp};
+use crate::radiance::bands;
+use crate::radiance::response::{hat_weight, Linearisation, Response};
+use crate::radiance::window::{ExposureWindow, MAX_EXPOSURES};
+
+/// Pixels per inner-loop chunk. Why 256: the merged channels and the gathered LUT values of a
+/// chunk (4 + 4 rows of 256 f32, 8 KB) stay in L1 next to the input rows, and fixed-size stack
+/// arrays need no heap scratch buffer.
+const CHUNK: usize = 256;
+
+/// The mask bit of channel `c` (R = 1, G = 2, B = 4, P = 8): set when no exposure measured that
+/// channel and at least one saturated it.
+pub const fn saturation_bit(c: Channel) -> u8 {
+    1 << (c as u8)
+}
+
+/// What one merge saw.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct MergeReport {
+    /// Exposures merged (the window's length).
+    pub exposures: usize,
+    /// Pixels with at least one saturation bit set.
+    pub saturated_pixels: usize,
+}
+
+/// Merges exposure windows into radiance maps. Holds no per-frame buffers: every per-frame
+/// quantity lives on the stack, so [`HdrMerger::merge`] allocates nothing (with `threads == 1`
+/// it does not call rayon at all).
+#[derive(Debug, Clone)]
+pub struct HdrMerger {
+    threads: usize,
+    isa: Isa,
+}
+
+/// One exposure as the kernels see it.
+#[derive(Clone, Copy)]
+struct FrameIn<'a> {
+    planes: &'a Rgbp<u16>,
+    /// `1 / (exposure_s * analogue_gain)`.
+    inv: f32,
+    /// Per channel, `lin(max_dn) * inv`: the lower bound a saturated sample gives.
+    sat: [f32; 4],
+}
+
+/// How a kernel linearises one channel.
+#[derive(Clone, Copy)]
+enum ChannelLin<'a> {
+    Linear,
+    /// Exactly `max_dn + 1` entries.
+    Lut(&'a [f32]),
+}
+
+/// Everything a band needs to read.
+struct Inputs<'a> {
+    frames: heapless::Vec<FrameIn<'a>, MAX_EXPOSURES>,
+    lins: [ChannelLin<'a>; 4],
+    max_dn: u16,
+    width: usize,
+    coeffs: Option<Coeffs>,
+}
+
+/// One row band: its first row and its rows of every output.
+struct Job<'a> {
+    y0: usize,
+    out: [&'a mut [f32]; 4],
+    lum: Option<&'a mut [f32]>,
+    mask: &'a mut [u8],
+    saturated: usize,
+}
+
+impl HdrMerger {
+    /// A merger that cuts frames into row bands for `threads` threads (1 = serial, no rayon).
+    /// With more, the bands run in the caller's rayon pool: call the merge inside
+    /// `pool.install(..)` to choose the pool (else rayon's global pool runs it).
+    pub fn new(threads: usize) -> Result<Self, PipelineError> {
+        bands::check_threads(threads)?;
+        Ok(HdrMerger {
+            threads,
+            isa: Isa::detect(),
+        })
+    }
+
+    /// The same merger running its kernels with `isa` ([`Isa::Scalar`] is the reference build;
+    /// every other set gives the same bits). An instruction set this CPU lacks is an error.
+    pub fn with_isa(self, isa: Isa) -> Result<Self, PipelineError> {
+        if !isa.is_supported() {
+            return Err(PipelineError::value(
+                "isa",
+                format!("instruction set {isa} is not supported by this CPU"),
+            ));
+        }
+        Ok(HdrMerger { isa, ..self })
+    }
+
+    /// The instruction set the kernels run with.
+    pub fn isa(&self) -> Isa {
+        self.isa
+    }
+
+    /// The thread setting.
+    pub fn threads(&self) -> usize {
+        self.threads
+    }
+
+    /// Merges the window's exposures into `out` (relative radiance R, G, B, P: linearised DN per
+    /// second at unit gain) and writes the saturation mask. `out` and `mask` must have the
+    /// window's size; the window must hold at least one exposure (while it fills, the merge
+    /// uses what it has).
+    pub fn merge(
+        &self,
+        window: &ExposureWindow,
+        response: &Response,
+        out: &mut Rgbp<f32>,
+        mask: &mut Plane<u8>,
+    ) -> Result<MergeReport, PipelineError> {
+        for p in &out.planes {
+            check_plane("out", p.width(), p.height(), window)?;
+        }
+        let inputs = prepare(window, response, None)?;
+        let [r, g, b, p] = &mut out.planes;
+        self.run(
+            [r.data_mut(), g.data_mut(), b.data_mut(), p.data_mut()],
+            None,
+            mask,
+            &inputs,
+        )
+    }
+
+    /// The merge fused with RGBP -> LMSR: writes `lmsr` (L, M, S, R in absolute units) and the
+    /// photopic luminance `y` straight from the exposures, in one pass, with the same mask and
+    /// values as [`HdrMerger::merge`] followed by [`ColorTransform::apply`] (up to f32
+    /// rounding). `transform.threads` is ignored: this merger's setting applies.
+    pub fn merge_lmsr(
+        &self,
+        window: &ExposureWindow,
+        response: &Response,
+        transform: &ColorTransform,
+        lmsr: &mut Rgbp<f32>,
+        y: &mut Plane<f32>,
+        mask: &mut Plane<u8>,
+    ) -> Result<MergeReport, PipelineError> {
+        ColorTransform {
+            threads: 1,
+            ..*transform
+        }
+        .validate()?;
+        for p in &lmsr.planes {
+            check_plane("lmsr", p.width(), p.height(), window)?;
+        }
+        check_plane("y", y.width(), y.height(), window)?;
+        let inputs = prepare(window, response, Some(transform.coeffs()))?;
+        let [l, m, s, r] = &mut lmsr.planes;
+        let out = [l.data_mut(), m.data_mut(), s.data_mut(), r.data_mut()];
+        self.run(out, Some(y.data_mut()), mask, &inputs)
+    }
+
+    fn run(
+        &self,
+        out: [&mut [f32]; 4],
+        lum: Option<&mut [f32]>,
+        mask: &mut Plane<u8>,
+        inputs: &Inputs<'_>,
+    ) -> Result<MergeReport, PipelineError> {
+        let w = inputs.width;
+        let h = inputs.frames[0].planes.height();
+        check_plane_size("mask", mask.width(), mask.height(), w, h)?;
+        let rows = bands::rows_per_band(h, self.threads);
+        let n = rows * w;
+        let mut jobs: heapless::Vec<Job<'_>, { bands::MAX_BANDS }> = heapless::Vec::new();
+        let [o0, o1, o2, o3] = out;
+        let mut lum_chunks = lum.map(|l| l.chunks_mut(n));
+        let it = o0
+            .chunks_mut(n)
+            .zip(o1.chunks_mut(n))
+            .zip(o2.chunks_mut(n))
+            .zip(o3.chunks_mut(n))
+            .zip(mask.data_mut().chunks_mut(n));
+        for (i, ((((a, b), c), d), m)) in it.enumerate() {
+            let lum = lum_chunks.as_mut().and_then(|it| it.next());
+            // Cannot fail: rows_per_band makes at most MAX_BANDS bands.
+            let _ = jobs.push(Job {
+                y0: i * rows,
+                out: [a, b, c, d],
+                lum,
+                mask: m,
+                saturated: 0,
+            });
+        }
+        let isa = self.isa;
+        bands::run(&mut jobs, self.threads, |job| run_job_isa(isa, job, inputs));
+        Ok(MergeReport {
+            exposures: inputs.frames.len(),
+            saturated_pixels: jobs.iter().map(|j| j.saturated).sum(),
+        })
+    }
+}
+
+/// Validates the window and the response and computes the per-frame constants.
+fn prepare<'a>(
+    window: &'a ExposureWindow,
+    response: &'a Response,
+    coeffs: Option<Coeffs>,
+) -> Result<Inputs<'a>, PipelineError> {
+    if window.is_empty() {
+        return Err(PipelineError::value(
+            "exposure window",
+            "no exposure has been pushed yet; nothing to merge",
+        ));
+    }
+    response.validate()?;
+    let lins = std::array::from_fn(|c| match &response.channels[c] {
+        Linearisation::Linear => ChannelLin::Linear,
+        Linearisation::Lut(lut) => ChannelLin::Lut(&lut[..=response.max_dn as usize]),
+    });
+    let mut frames = heapless::Vec::new();
+    for (planes, meta) in window.iter() {
+        // The window validated every frame on push; this keeps the merge honest on its own.
+        meta.validate()?;
+        let inv = (1.0 / (meta.exposure_s * meta.analogue_gain)) as f32;
+        if !(inv.is_finite() && inv > 0.0) {
+            return Err(PipelineError::value(
+                "exposure_s",
+                format!(
+                    "frame {}: exposure x gain {:e} s is out of the f32 range",
+                    meta.sequence,
+                    meta.exposure_s * meta.analogue_gain
+                ),
+            ));
+        }
+        let sat = Channel::ALL.map(|c| response.lin(c, response.max_dn) * inv);
+        // Cannot fail: a window holds at most MAX_EXPOSURES frames.
+        let _ = frames.push(FrameIn { planes, inv, sat });
+    }
+    Ok(Inputs {
+        frames,
+        lins,
+        max_dn: response.max_dn,
+        width: window.width(),
+        coeffs,
+    })
+}
+
+fn check_plane(
+    name: &'static str,
+    w: usize,
+    h: usize,
+    window: &ExposureWindow,
+) -> Result<(), PipelineError> {
+    check_plane_size(name, w, h, window.width(), window.height())
+}
+
+fn check_plane_size(
+    name: &'static str,
+    w: usize,
+    h: usize,
+    ww: usize,
+    wh: usize,
+) -> Result<(), PipelineError> {
+    if w != ww || h != wh {
+        return Err(color::size_error(name, w, h, ww, wh));
+    }
+    Ok(())
+}
+
+/// Runs one band with the instruction set `isa` (checked supported by [`HdrMerger::with_isa`]).
+fn run_job_isa(isa: Isa, job: &mut Job<'_>, inp: &Inputs<'_>) {
+    match isa {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: `with_isa` only stores an Isa that `is_supported` on this CPU.
+        Isa::Avx2 => unsafe { x86::run_job_avx2(job, inp) },
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: as above.
+        Isa::Sse41 => unsafe { x86::run_job_sse41(job, inp) },
+        // Scalar is the reference: the same source compiled for the baseline target (on
+        // aarch64 that already includes NEON, so `Neon` runs it too).
+        _ => run_job(job, inp),
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    //! The same kernels compiled with wider vectors. No `mul_add` is written anywhere, and
+    //! Rust never contracts `a * b + c` on its own, so every version gives the same bits.
+    use super::{run_job, Inputs, Job};
+
+    #[target_feature(enable = "avx2")]
+    pub(super) unsafe fn run_job_avx2(job: &mut Job<'_>, inp: &Inputs<'_>) {
+        run_job(job, inp)
+    }
+
+    #[target_feature(enable = "sse4.1")]
+    pub(super) unsafe fn run_job_sse41(job: &mut Job<'_>, inp: &Inputs<'_>) {
+        run_job(job, inp)
+    }
+}
+
+/// Merges one band, chunk by chunk.
+#[inline(always)]
+fn run_job(job: &mut Job<'_>, inp: &Inputs<'_>) {
+    let w = inp.width;
+    let rows = job.mask.len() / w;
+    let mut merged = [[0.0f32; CHUNK]; 4];
+    let mut flags = [0u8; CHUNK];
+    let mut lins = [[0.0f32; CHUNK]; 4];
+    for r in 0..rows {
+        let y = job.y0 + r;
+        let mut x0 = 0;
+        while x0 < w {
+            let len = CHUNK.min(w - x0);
+            let flags = &mut flags[..len];
+            flags.fill(0);
+            for (c, m) in merged.iter_mut().enumerate() {
+                merge_channel(c, inp, y, x0, &mut m[..len], flags, &mut lins);
+            }
+            let o = r * w + x0;
+            let [m0, m1, m2, m3] = &merged;
+            let m = [&m0[..len], &m1[..len], &m2[..len], &m3[..len]];
+            let out = job.out.each_mut().map(|p| &mut p[o..o + len]);
+            match (&inp.coeffs, job.lum.as_deref_mut()) {
+                (Some(k), Some(lum)) => transform_rows(k, m, out, &mut lum[o..o + len]),
+                _ => {
+                    for (dst, src) in out.into_iter().zip(m) {
+                        dst.copy_from_slice(src);
+                    }
+                }
+            }
+            job.mask[o..o + len].copy_from_slice(flags);
+            job.saturated += flags.iter().map(|&f| usize::from(f != 0)).sum::<usize>();
+            x0 += len;
+        }
+    }
+}
+
+/// Merges channel `c` of pixels `x0 .. x0 + out.len()` of row `y` into `out`, setting the
+/// channel's bit in `flags` where no exposure measured it but one saturated it.
+#[inline(always)]
+fn merge_channel(
+    c: usize,
+    inp: &Inputs<'_>,
+    y: usize,
+    x0: usize,
+    out: &mut [f32],
+    flags: &mut [u8],
+    lins: &mut [[f32; CHUNK]; 4],
+) {
+    let k = Kernel {
+        max_dn: inp.max_dn,
+        bit: 1u8 << c,
+    };
+    match inp.lins[c] {
+        ChannelLin::Linear => k.channel::<false>(&[], c, inp, y, x0, out, flags, lins),
+        ChannelLin::Lut(lut) => k.channel::<true>(lut, c, inp, y, x0, out, flags, lins),
+    }
+}
+
+/// The per-pixel arithmetic of the merge.
+#[derive(Clone, Copy)]
+struct Kernel {
+    max_dn: u16,
+    bit: u8,
+}
+
+impl Kernel {
+    /// Picks the loop for the window's length: brackets of 1 to 4 exposures (video brackets
+    /// are 2-4) keep every sum in registers; longer ones (offline stacks) accumulate frame by
+    /// frame in stack arrays, with the same operations in the same order (so the same bits).
+    /// `LUT`: the channel has a LUT (`lut`, `max_dn + 1` entries), else it is linear.
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    fn channel<const LUT: bool>(
+        self,
+        lut: &[f32],
+        c: usize,
+        inp: &Inputs<'_>,
+        y: usize,
+        x0: usize,
+        out: &mut [f32],
+        flags: &mut [u8],
+        lins: &mut [[f32; CHUNK]; 4],
+    ) {
+        let fr = &inp.frames[..];
+        let n = out.len();
+        let row = |k: usize| &fr[k].planes.planes[c].row(y)[x0..x0 + n];
+        // lin(z) of a LUT channel, gathered frame by frame before the vector loop (a gather
+        // inside it would keep the whole loop scalar). Scratch from the caller, so a linear
+        // channel does not clear it.
+        if LUT && fr.len() <= 4 {
+            for (k, l) in lins.iter_mut().enumerate().take(fr.len()) {
+                self.gather(lut, row(k), &mut l[..n]);
+            }
+        }
+        let [l0, l1, l2, l3] = &*lins;
+        let (l0, l1, l2, l3) = (&l0[..n], &l1[..n], &l2[..n], &l3[..n]);
+        let inv = |k: usize| fr[k].inv;
+        let sat = |k: usize| fr[k].sat[c];
+        match fr.len() {
+            1 => self.fused::<1, LUT>([row(0)], [l0], [inv(0)], [sat(0)], out, flags),
+            2 => self.fused::<2, LUT>(
+                [row(0), row(1)],
+                [l0, l1],
+                [inv(0), inv(1)],
+                [sat(0), sat(1)],
+                out,
+                flags,
+            ),
+            3 => self.fused::<3, LUT>(
+                [row(0), row(1), row(2)],
+                [l0, l1, l2],
+                [inv(0), inv(1), inv(2)],
+                [sat(0), sat(1), sat(2)],
+                out,
+                flags,
+            ),
+            4 => self.fused::<4, LUT>(
+                [row(0), row(1), row(2), row(3)],
+                [l0, l1, l2, l3],
+                [inv(0), inv(1), inv(2), inv(3)],
+                [sat(0), sat(1), sat(2), sat(3)],
+                out,
+                flags,
+            ),
+            _ => self.accumulated::<LUT>(lut, fr, c, y, x0, out, flags),
+        }
+    }
+
+    /// `out[i] = lut[min(zs[i], max_dn)]`.
+    #[inline(always)]
+    fn gather(self, lut: &[f32], zs: &[u16], out: &mut [f32]) {
+        // One check here lets the compiler drop the per-sample bounds check: `lut` has
+        // `max_dn + 1` entries (validated) and every index is at most `max_dn`.
+        let Some(lut) = lut.get(..=self.max_dn as usize) else {
+            return;
+        };
+        for (o, &z) in out.iter_mut().zip(zs) {
+            *o = lut[z.min(self.max_dn) as usize];
+        }
+    }
+
+    /// Adds one sample to the sums: `num += lin(z) w(z) inv`, `den += w(z)` (f32; `w` is an
+    /// integer, so `den` is exact and is 0 exactly when no sample was usable), and the largest
+    /// clamped DN seen (u16). Branch-free. `l` is `lin(z)` for a LUT channel; a linear
+    /// channel uses `z` itself.
+    #[inline(always)]
+    fn add<const LUT: bool>(self, zi: u16, l: f32, inv: f32, acc: Acc) -> Acc {
+        let zc = zi.min(self.max_dn);
+        let z = f32::from(zc);
+        let a = f32::from(self.max_dn) - z;
+        let w = if z < a { z } else { a };
+        let lin = if LUT { l } else { z };
+        Acc {
+            num: acc.num + lin * w * inv,
+            den: acc.den + w,
+            zmax: acc.zmax.max(zc),
+        }
+    }
+
+    /// The merged value (0 where no sample was usable: [`Kernel::fix_saturated`] then puts
+    /// the bound there) and the flag bit: no usable sample (`den == 0`) but a non-zero DN,
+    /// which must then have been saturated.
+    #[inline(always)]
+    fn finish(self, acc: Acc) -> (f32, u8) {
+        // `den` is 0 or at least 1 (a sum of integer weights), and `num` is 0 when `den` is.
+        let den = if acc.den > 1.0 { acc.den } else { 1.0 };
+        let flagged = (acc.den == 0.0) & (acc.zmax > 0);
+        (acc.num / den, u8::from(flagged) * self.bit)
+    }
+
+    /// Writes the saturation bound (`lin(max_dn) / (t g)` of the shortest saturated exposure,
+    /// i.e. the largest `sat`) where `flags` has this channel's bit. Flagged pixels are rare
+    /// (saturated in every exposure), so this is a scan plus a scalar loop over the few.
+    #[inline(always)]
+    fn fix_saturated(self, rows: &[&[u16]], sat: &[f32], out: &mut [f32], flags: &[u8]) {
+        if !flags
+            .iter()
+            .fold(false, |any, &f| any | (f & self.bit != 0))
+        {
+            return;
+        }
+        for (i, (o, &f)) in out.iter_mut().zip(flags).enumerate() {
+            if f & self.bit != 0 {
+                *o = rows
+                    .iter()
+                    .zip(sat)
+                    .filter(|(r, _)| r[i] >= self.max_dn)
+                    .fold(0.0, |b: f32, (_, &s)| if s > b { s } else { b });
+            }
+        }
+    }
+
+    /// All `N` exposures per pixel in one loop, sums in registers.
+    #[inline(always)]
+    fn fused<const N: usize, const LUT: bool>(
+        self,
+        rows: [&[u16]; N],
+        lins: [&[f32]; N],
+        inv: [f32; N],
+        sat: [f32; N],
+        out: &mut [f32],
+        flags: &mut [u8],
+    ) {
+        let n = out.len();
+        let rows = rows.map(|r| &r[..n]);
+        let lins = lins.map(|l| &l[..n]);
+        let flags = &mut flags[..n];
+        let pixel = |i: usize| {
+            let mut acc = Acc::default();
+            for k in 0..N {
+                let l = if LUT { lins[k][i] } else { 0.0 };
+                acc = self.add::<LUT>(rows[k][i], l, inv[k], acc);
+            }
+            self.finish(acc)
+        };
+        for i in 0..n {
+            let (v, fl) = pixel(i);
+            out[i] = v;
+            flags[i] |= fl;
+        }
+        self.fix_saturated(&rows, &sat, out, flags);
+    }
+
+    /// Any number of exposures: frame by frame into stack accumulators, the same operations
+    /// in the same order as [`Kernel::fused`].
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    fn accumulated<const LUT: bool>(
+        self,
+        lut: &[f32],
+        frames: &[FrameIn<'_>],
+        c: usize,
+        y: usize,
+        x0: usize,
+        out: &mut [f32],
+        flags: &mut [u8],
+    ) {
+        let n = out.len();
+        let mut acc = [Acc::default(); CHUNK];
+        let mut lin = [0.0f32; CHUNK];
+        let (acc, lin) = (&mut acc[..n], &mut lin[..n]);
+        for f in frames {
+            let zs = &f.planes.planes[c].row(y)[x0..x0 + n];
+            if LUT {
+                self.gather(lut, zs, lin);
+            }
+            for i in 0..n {
+                acc[i] = self.add::<LUT>(zs[i], lin[i], f.inv, acc[i]);
+            }
+        }
+        let flags = &mut flags[..n];
+        for i in 0..n {
+            let (v, f) = self.finish(acc[i]);
+            out[i] = v;
+            flags[i] |= f;
+        }
+        // Flagged pixels: the bound, frame by frame as in `fix_saturated`.
+        if flags.iter().any(|&f| f & self.bit != 0) {
+            for (i, o) in out.iter_mut().enumerate() {
+                if flags[i] & self.bit != 0 {
+                    *o = frames
+                        .iter()
+                        .filter(|f| f.planes.planes[c].row(y)[x0 + i] >= self.max_dn)
+                        .fold(0.0, |b: f32, f| if f.sat[c] > b { f.sat[c] } else { b });
+                }
+            }
+        }
+    }
+}
+
+/// The running sums of one pixel and channel.
+#[derive(Clone, Copy, Default)]
+struct Acc {
+    num: f32,
+    den: f32,
+    zmax: u16,
+}
+
+/// The slow reference of one channel of one pixel, in f64, straight from the definition:
+/// `samples` are `(dn, exposure_s * analogue_gain)` of each exposure. Returns the merged value
+/// and whether the channel is flagged saturated. The kernels are tested against it.
+pub fn merge_sample_reference(
+    response: &Response,
+    c: Channel,
+    samples: &[(u16, f64)],
+) -> (f64, bool) {
+    let (mut num, mut den, mut bound) = (0.0f64, 0.0f64, 0.0f64);
+    for &(z, te) in samples {
+        let w = f64::from(hat_weight(z, response.max_dn));
+        num += w * f64::from(response.lin(c, z)) / te;
+        den += w;
+        if z >= response.max_dn {
+            bound = bound.max(f64::from(response.lin(c, response.max_dn)) / te);
+        }
+    }
+    if den > 0.0 {
+        (num / den, false)
+    } else {
+        (bound, bound > 0.0)
+    }
+}
