@@ -85,47 +85,54 @@ impl ImpulseRows {
     }
 }
 
-/// Scratch rows of one worker.
-pub struct ImpulseScratch {
-    lo: Vec<u16>,
-    hi: Vec<u16>,
-}
+/// Lanes per block (16 u16: one AVX2 register, two SSE/NEON registers).
+const L: usize = 16;
 
-impl ImpulseScratch {
-    pub fn new(width: usize) -> Self {
-        ImpulseScratch {
-            lo: vec![0; width],
-            hi: vec![0; width],
+/// Where `sel` is set: `out = clamp(min(v, white), lo, hi) - black` (saturating), with `lo`
+/// and `hi` the minimum and maximum of the (white-capped) neighbour rows `nb`, all in one pass.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn clamp_set_body(out: &mut [u16], v: &[u16], nb: &[&[u16]], sel: &[u16], white: u16, black: u16) {
+    let w = out.len();
+    let k = nb.len().min(8);
+    let nb: [&[u16]; 8] = std::array::from_fn(|i| if i < k { &nb[i][..w] } else { &[][..] });
+    let (v, sel) = (&v[..w], &sel[..w]);
+    let one = |lo: u16, hi: u16, v: u16, s: u16, o: u16| {
+        let c = v.min(white).max(lo).min(hi).saturating_sub(black);
+        (c & s) | (o & !s)
+    };
+    let mut x = 0;
+    while x + L <= w {
+        let (mut lo, mut hi) = ([u16::MAX; L], [0u16; L]);
+        for row in nb.iter().take(k) {
+            let r: &[u16; L] = row[x..x + L].try_into().unwrap();
+            for i in 0..L {
+                let s = r[i].min(white);
+                lo[i] = lo[i].min(s);
+                hi[i] = hi[i].max(s);
+            }
         }
+        let vv: &[u16; L] = v[x..x + L].try_into().unwrap();
+        let sv: &[u16; L] = sel[x..x + L].try_into().unwrap();
+        let o: &mut [u16; L] = (&mut out[x..x + L]).try_into().unwrap();
+        for i in 0..L {
+            o[i] = one(lo[i], hi[i], vv[i], sv[i], o[i]);
+        }
+        x += L;
+    }
+    for x in x..w {
+        let (mut lo, mut hi) = (u16::MAX, 0u16);
+        for row in nb.iter().take(k) {
+            lo = lo.min(row[x].min(white));
+            hi = hi.max(row[x].min(white));
+        }
+        out[x] = one(lo, hi, v[x], sel[x], out[x]);
     }
 }
 
 multiversion! {
-    /// `lo = min(lo, nb)`, `hi = max(hi, nb)`, all capped at `white` first.
-    fn minmax_acc(lo: &mut [u16], hi: &mut [u16], nb: &[u16], white: u16) {
-        for ((l, h), &v) in lo.iter_mut().zip(hi.iter_mut()).zip(nb) {
-            let v = v.min(white);
-            *l = (*l).min(v);
-            *h = (*h).max(v);
-        }
-    }
-}
-
-multiversion! {
-    /// Where `sel` is set: `out = clamp(min(v, white), lo, hi) - black` (saturating).
-    fn clamp_select(
-        out: &mut [u16],
-        v: &[u16],
-        lo: &[u16],
-        hi: &[u16],
-        sel: &[u16],
-        white: u16,
-        black: u16,
-    ) {
-        for ((((o, &v), &l), &h), &s) in out.iter_mut().zip(v).zip(lo).zip(hi).zip(sel) {
-            let c = v.min(white).max(l).min(h).saturating_sub(black);
-            *o = (c & s) | (*o & !s);
-        }
+    fn clamp_set(out: &mut [u16], v: &[u16], nb: &[&[u16]], sel: &[u16], white: u16, black: u16) {
+        clamp_set_body(out, v, nb, sel, white, black)
     }
 }
 
@@ -148,7 +155,6 @@ pub fn impulse_rows(
     filter: bool,
     rows: std::ops::Range<usize>,
     out: &mut [u16],
-    scratch: &mut ImpulseScratch,
 ) {
     let (w, h) = (m.width(), m.height());
     debug_assert_eq!(table.width, w);
@@ -174,24 +180,19 @@ pub fn impulse_rows(
         }
         let span = r..w - r;
         for (offs, sel) in &table.sets[y % table.n] {
-            let (lo, hi) = (&mut scratch.lo[span.clone()], &mut scratch.hi[span.clone()]);
-            lo.fill(u16::MAX);
-            hi.fill(0);
-            for &(dx, dy) in offs {
+            let mut nb: [&[u16]; 8] = [&[]; 8];
+            for (slot, &(dx, dy)) in nb.iter_mut().zip(offs) {
                 let sy = (y as isize + dy as isize) as usize;
                 let x0 = (span.start as isize + dx as isize) as usize;
-                minmax_acc(isa, lo, hi, &m.row(sy)[x0..x0 + span.len()], white);
+                *slot = &m.row(sy)[x0..x0 + span.len()];
             }
-            clamp_select(
-                isa,
+            let k = offs.len().min(8);
+            let (o, v, s) = (
                 &mut orow[span.clone()],
                 &m.row(y)[span.clone()],
-                lo,
-                hi,
                 &sel[span.clone()],
-                white,
-                black,
             );
+            clamp_set(isa, o, v, &nb[..k], s, white, black);
         }
         for x in (0..r).chain(w - r..w) {
             orow[x] = impulse_pixel(m, layout, filter, x, y);

@@ -93,6 +93,8 @@ fn nearest_sample(src: &Plane<u16>, tile: &CfaTile, c: Channel, x: usize, y: usi
 pub struct InterpScratch {
     ring: usize,
     hsum: Vec<u32>,
+    /// Whether each ring row holds any site of the class.
+    live: Vec<bool>,
 }
 
 impl InterpScratch {
@@ -102,6 +104,7 @@ impl InterpScratch {
         InterpScratch {
             ring,
             hsum: vec![0; ring * width],
+            live: vec![false; ring],
         }
     }
 }
@@ -175,6 +178,10 @@ impl ClassRows {
             classes,
         }
     }
+    /// Whether row `y` holds any site of class `c`.
+    fn row_has_sites(&self, c: Channel, y: usize) -> bool {
+        self.mask(c, y).iter().take(self.n).any(|&m| m != 0)
+    }
     fn mask(&self, c: Channel, y: usize) -> &[u16] {
         let base = (y % self.n) * self.width;
         &self.classes[c.index()].mask[base..base + self.width]
@@ -233,11 +240,17 @@ fn hsum_fixed<const R: usize>(src: &[u16], mask: &[u16], out: &mut [u32]) {
     }
 }
 
-/// One pass over the row: the vertical tent over `rows` (2R+1 horizontal sums, top to
-/// bottom), normalised by `recip`, with the class's own samples kept where `mask & keep_all`.
+/// The most rows a vertical window holds (reach 3).
+const MAX_WINDOW: usize = 2 * MAX_FAST_REACH + 1;
+
+/// One pass over the row: the vertical tent as `sum k * row` over the window's live rows
+/// (rows holding no site of the class are all zero and left out: for R and B of the sparse
+/// tile, half of them), normalised by `recip`, with the class's own samples kept where
+/// `mask & keep_all` is set.
 #[inline(always)]
-fn vfinish_fixed<const R: usize>(
+fn vfinish_body(
     rows: &[&[u32]],
+    weights: &[u32],
     recip: &[f32],
     mask: &[u16],
     keep_all: u16,
@@ -245,22 +258,14 @@ fn vfinish_fixed<const R: usize>(
     out: &mut [u16],
 ) {
     let w = out.len();
-    let rows: [&[u32]; 7] =
-        std::array::from_fn(|i| if i <= 2 * R { &rows[i][..w] } else { &[][..] });
-    let pixel = |x: usize| {
-        let mut a = 0u32;
-        for (d, row) in rows.iter().enumerate().take(2 * R + 1) {
-            a += (R + 1 - d.abs_diff(R)) as u32 * row[x];
-        }
-        let q = normalise_f32(a, recip[x]);
-        let k = mask[x] & keep_all;
-        (q & !k) | (own[x] & k)
-    };
+    let live = rows.len().min(weights.len()).min(MAX_WINDOW);
+    let rows: [&[u32]; MAX_WINDOW] =
+        std::array::from_fn(|i| if i < live { &rows[i][..w] } else { &[][..] });
+    let (recip, mask, own) = (&recip[..w], &mask[..w], &own[..w]);
     let mut x = 0;
     while x + L <= w {
         let mut acc = [0u32; L];
-        for (d, row) in rows.iter().enumerate().take(2 * R + 1) {
-            let k = (R + 1 - d.abs_diff(R)) as u32;
+        for (row, &k) in rows.iter().zip(weights).take(live) {
             let rv: &[u32; L] = row[x..x + L].try_into().unwrap();
             for i in 0..L {
                 acc[i] += k * rv[i];
@@ -277,8 +282,29 @@ fn vfinish_fixed<const R: usize>(
         }
         x += L;
     }
-    for (x, o) in out.iter_mut().enumerate().skip(x) {
-        *o = pixel(x);
+    for x in x..w {
+        let a: u32 = rows
+            .iter()
+            .zip(weights)
+            .take(live)
+            .map(|(row, &k)| k * row[x])
+            .sum();
+        let k = mask[x] & keep_all;
+        out[x] = (normalise_f32(a, recip[x]) & !k) | (own[x] & k);
+    }
+}
+
+multiversion! {
+    fn vfinish(
+        rows: &[&[u32]],
+        weights: &[u32],
+        recip: &[f32],
+        mask: &[u16],
+        keep_all: u16,
+        own: &[u16],
+        out: &mut [u16],
+    ) {
+        vfinish_body(rows, weights, recip, mask, keep_all, own, out)
     }
 }
 
@@ -290,21 +316,6 @@ multiversion! {
 }
 multiversion! {
     fn hsum_r3(src: &[u16], mask: &[u16], out: &mut [u32]) { hsum_fixed::<3>(src, mask, out) }
-}
-multiversion! {
-    fn vfinish_r1(rows: &[&[u32]], recip: &[f32], mask: &[u16], keep_all: u16, own: &[u16], out: &mut [u16]) {
-        vfinish_fixed::<1>(rows, recip, mask, keep_all, own, out)
-    }
-}
-multiversion! {
-    fn vfinish_r2(rows: &[&[u32]], recip: &[f32], mask: &[u16], keep_all: u16, own: &[u16], out: &mut [u16]) {
-        vfinish_fixed::<2>(rows, recip, mask, keep_all, own, out)
-    }
-}
-multiversion! {
-    fn vfinish_r3(rows: &[&[u32]], recip: &[f32], mask: &[u16], keep_all: u16, own: &[u16], out: &mut [u16]) {
-        vfinish_fixed::<3>(rows, recip, mask, keep_all, own, out)
-    }
 }
 
 /// Interpolates class `c` of `src` for output `rows` into `out` (those rows, row-major).
@@ -353,27 +364,42 @@ pub fn normconv_rows(
             let slot = next % ring;
             let hrow = &mut scratch.hsum[slot * w..(slot + 1) * w];
             let (s, m) = (src.row(next), table.mask(c, next));
-            match r {
-                1 => hsum_r1(isa, s, m, hrow),
-                2 => hsum_r2(isa, s, m, hrow),
-                _ => hsum_r3(isa, s, m, hrow),
+            let live = table.row_has_sites(c, next);
+            scratch.live[slot] = live;
+            if live {
+                match r {
+                    1 => hsum_r1(isa, s, m, hrow),
+                    2 => hsum_r2(isa, s, m, hrow),
+                    _ => hsum_r3(isa, s, m, hrow),
+                }
             }
             next += 1;
         }
-        let mut window: [&[u32]; 7] = [&[]; 7];
-        for (i, slot) in window.iter_mut().enumerate().take(2 * r + 1) {
+        let mut window: [&[u32]; MAX_WINDOW] = [&[]; MAX_WINDOW];
+        let mut weights = [0u32; MAX_WINDOW];
+        let mut live = 0;
+        for i in 0..=2 * r {
             let sy = (y + i).saturating_sub(r).min(h - 1);
-            let at = (sy % ring) * w;
-            *slot = &scratch.hsum[at..at + w];
+            let slot = sy % ring;
+            if scratch.live[slot] {
+                window[live] = &scratch.hsum[slot * w..(slot + 1) * w];
+                weights[live] = tent.weight(i as isize - r as isize);
+                live += 1;
+            }
         }
         let key = table.key(r, y);
         let (recip, mask, own) = (table.recip(c, key), table.mask(c, y), src.row(y));
         let orow = &mut out[(y - rows.start) * w..(y - rows.start + 1) * w];
-        match r {
-            1 => vfinish_r1(isa, &window[..3], recip, mask, keep_all, own, orow),
-            2 => vfinish_r2(isa, &window[..5], recip, mask, keep_all, own, orow),
-            _ => vfinish_r3(isa, &window[..7], recip, mask, keep_all, own, orow),
-        }
+        vfinish(
+            isa,
+            &window[..live],
+            &weights[..live],
+            recip,
+            mask,
+            keep_all,
+            own,
+            orow,
+        );
         for &x in table.empty(c, key) {
             orow[x] = pixel(x, y);
         }

@@ -28,7 +28,7 @@ use crate::error::PipelineError;
 use crate::frame::MosaicView;
 use crate::isa::Isa;
 use crate::planes::{Plane, Rgbp};
-use impulse::{impulse_rows, ImpulseRows, ImpulseScratch};
+use impulse::{impulse_rows, ImpulseRows};
 use interp::{normconv_rows, ClassRows, InterpScratch};
 use layout::Layout;
 use median::{median7_rows, Median7Scratch};
@@ -114,7 +114,6 @@ impl Default for DemosaicConfig {
 /// One worker's share: a range of output rows and its scratch.
 struct Band {
     rows: Range<usize>,
-    impulse: ImpulseScratch,
     interp: InterpScratch,
     median: Median7Scratch,
     p_c_low: Vec<u16>,
@@ -182,7 +181,6 @@ impl Demosaicer {
             .step_by(band_rows)
             .map(|y0| Band {
                 rows: y0..(y0 + band_rows).min(height),
-                impulse: ImpulseScratch::new(width),
                 interp: InterpScratch::new(width, layout.max_reach()),
                 median: Median7Scratch::new(width),
                 p_c_low: vec![0; band_rows * width],
@@ -285,7 +283,6 @@ impl Demosaicer {
                 filter,
                 band.rows.clone(),
                 rows,
-                &mut band.impulse,
             )
         });
 

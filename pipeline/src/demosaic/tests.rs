@@ -236,3 +236,41 @@ fn fixed_demosaic_checksum_is_the_same_on_every_architecture() {
         assert_eq!(hash, want, "{denoise:?} {isa}: {hash:#x}");
     }
 }
+
+/// CPU time of this thread in ns (`/proc/thread-self/schedstat`; wall time elsewhere): a figure
+/// that stays meaningful on a loaded machine, unlike wall time.
+fn thread_cpu_ns(wall: std::time::Instant) -> f64 {
+    std::fs::read_to_string("/proc/thread-self/schedstat")
+        .ok()
+        .and_then(|s| s.split_whitespace().next()?.parse::<f64>().ok())
+        .unwrap_or_else(|| wall.elapsed().as_nanos() as f64)
+}
+
+#[test]
+#[ignore = "timing; run with --ignored --nocapture (criterion: cargo bench --bench demosaic)"]
+fn speed_on_a_1320x736_frame_one_thread() {
+    let (w, h) = (1320, 736);
+    let mut rng = Rng::new(5);
+    let data: Vec<u16> = (0..w * h).map(|_| rng.below(4096)).collect();
+    let m = MosaicView::new(&data, w, h, w, 12, 64, 4095).unwrap();
+    let wall = std::time::Instant::now();
+    for denoise in DENOISERS {
+        for isa in Isa::all_supported() {
+            let cfg = DemosaicConfig {
+                denoise,
+                isa,
+                ..Default::default()
+            };
+            let mut d = Demosaicer::new(w, h, CfaTile::default(), cfg).unwrap();
+            let mut out = Rgbp::new(w, h);
+            d.process(&m, &mut out).unwrap();
+            let reps = if isa == Isa::Scalar { 3 } else { 30 };
+            let t = thread_cpu_ns(wall);
+            for _ in 0..reps {
+                d.process(&m, &mut out).unwrap();
+            }
+            let ms = (thread_cpu_ns(wall) - t) / reps as f64 * 1e-6;
+            println!("demosaic {denoise:?} {isa}: {ms:.2} ms per frame (thread CPU time)");
+        }
+    }
+}
