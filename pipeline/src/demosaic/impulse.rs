@@ -4,7 +4,7 @@
 //! neighbourhood's range, while a fine line or an edge, which its neighbours share, passes
 //! unchanged. The same pass subtracts the black level and caps samples at the white level.
 
-use super::layout::Layout;
+use super::layout::{Layout, MAX_NEIGHBOURS};
 use super::simd::multiversion;
 use crate::frame::MosaicView;
 use crate::isa::Isa;
@@ -38,7 +38,7 @@ pub fn impulse_pixel(m: &MosaicView, layout: &Layout, filter: bool, x: usize, y:
 }
 
 /// The offsets of one neighbour set, and which columns (0xFFFF/0 over the full width) use it.
-type NeighbourSet = (heapless::Vec<(i8, i8), 8>, Vec<u16>);
+type NeighbourSet = (heapless::Vec<(i8, i8), MAX_NEIGHBOURS>, Vec<u16>);
 
 /// For each row phase, the distinct neighbour sets of its columns and which columns use each.
 pub struct ImpulseRows {
@@ -94,8 +94,9 @@ const L: usize = 16;
 #[allow(clippy::too_many_arguments)]
 fn clamp_set_body(out: &mut [u16], v: &[u16], nb: &[&[u16]], sel: &[u16], white: u16, black: u16) {
     let w = out.len();
-    let k = nb.len().min(8);
-    let nb: [&[u16]; 8] = std::array::from_fn(|i| if i < k { &nb[i][..w] } else { &[][..] });
+    let k = nb.len().min(MAX_NEIGHBOURS);
+    let nb: [&[u16]; MAX_NEIGHBOURS] =
+        std::array::from_fn(|i| if i < k { &nb[i][..w] } else { &[][..] });
     let (v, sel) = (&v[..w], &sel[..w]);
     let one = |lo: u16, hi: u16, v: u16, s: u16, o: u16| {
         let c = v.min(white).max(lo).min(hi).saturating_sub(black);
@@ -180,13 +181,13 @@ pub fn impulse_rows(
         }
         let span = r..w - r;
         for (offs, sel) in &table.sets[y % table.n] {
-            let mut nb: [&[u16]; 8] = [&[]; 8];
+            let mut nb: [&[u16]; MAX_NEIGHBOURS] = [&[]; MAX_NEIGHBOURS];
             for (slot, &(dx, dy)) in nb.iter_mut().zip(offs) {
                 let sy = (y as isize + dy as isize) as usize;
                 let x0 = (span.start as isize + dx as isize) as usize;
                 *slot = &m.row(sy)[x0..x0 + span.len()];
             }
-            let k = offs.len().min(8);
+            let k = offs.len().min(MAX_NEIGHBOURS);
             let (o, v, s) = (
                 &mut orow[span.clone()],
                 &m.row(y)[span.clone()],

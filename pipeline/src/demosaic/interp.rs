@@ -11,6 +11,7 @@
 //! per-pixel reference [`normconv_pixel`].
 
 use super::layout::{normalise_f32, recip_of, Layout, Tent};
+use super::ratio::ratio_pixel;
 use super::simd::multiversion;
 use crate::cfa::{CfaTile, Channel};
 use crate::isa::Isa;
@@ -93,6 +94,8 @@ fn nearest_sample(src: &Plane<u16>, tile: &CfaTile, c: Channel, x: usize, y: usi
 pub struct InterpScratch {
     ring: usize,
     hsum: Vec<u32>,
+    /// A second ring for the fused colour restore (sums of `P_high` at the colour's sites).
+    hsum_p: Vec<u32>,
     /// Whether each ring row holds any site of the class.
     live: Vec<bool>,
 }
@@ -104,6 +107,7 @@ impl InterpScratch {
         InterpScratch {
             ring,
             hsum: vec![0; ring * width],
+            hsum_p: vec![0; ring * width],
             live: vec![false; ring],
         }
     }
@@ -248,7 +252,7 @@ const MAX_WINDOW: usize = 2 * MAX_FAST_REACH + 1;
 /// tile, half of them), normalised by `recip`, with the class's own samples kept where
 /// `mask & keep_all` is set.
 #[inline(always)]
-fn vfinish_body(
+fn vfinish_body<const KEEP: bool>(
     rows: &[&[u32]],
     weights: &[u32],
     recip: &[f32],
@@ -277,8 +281,12 @@ fn vfinish_body(
         let o: &mut [u16; L] = (&mut out[x..x + L]).try_into().unwrap();
         for i in 0..L {
             let q = normalise_f32(acc[i], rc[i]);
-            let k = mk[i] & keep_all;
-            o[i] = (q & !k) | (ow[i] & k);
+            o[i] = if KEEP {
+                let k = mk[i] & keep_all;
+                (q & !k) | (ow[i] & k)
+            } else {
+                q
+            };
         }
         x += L;
     }
@@ -304,7 +312,11 @@ multiversion! {
         own: &[u16],
         out: &mut [u16],
     ) {
-        vfinish_body(rows, weights, recip, mask, keep_all, own, out)
+        if keep_all != 0 {
+            vfinish_body::<true>(rows, weights, recip, mask, keep_all, own, out)
+        } else {
+            vfinish_body::<false>(rows, weights, recip, mask, keep_all, own, out)
+        }
     }
 }
 
@@ -398,6 +410,169 @@ pub fn normconv_rows(
             mask,
             keep_all,
             own,
+            orow,
+        );
+        for &x in table.empty(c, key) {
+            orow[x] = pixel(x, y);
+        }
+    }
+}
+
+/// The fused colour restore: `sum k * a` and `sum k * b` over the live rows of two windows with
+/// the same weights, each normalised (`C_low`, `P_c,low`), then the ratio with `p` (P_high).
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn restore_body(
+    rows_a: &[&[u32]],
+    rows_b: &[&[u32]],
+    weights: &[u32],
+    recip: &[f32],
+    p: &[u16],
+    floor: u16,
+    max: u16,
+    out: &mut [u16],
+) {
+    let w = out.len();
+    let live = rows_a
+        .len()
+        .min(rows_b.len())
+        .min(weights.len())
+        .min(MAX_WINDOW);
+    let ra: [&[u32]; MAX_WINDOW] =
+        std::array::from_fn(|i| if i < live { &rows_a[i][..w] } else { &[][..] });
+    let rb: [&[u32]; MAX_WINDOW] =
+        std::array::from_fn(|i| if i < live { &rows_b[i][..w] } else { &[][..] });
+    let (recip, p) = (&recip[..w], &p[..w]);
+    let mut x = 0;
+    while x + L <= w {
+        let (mut a, mut b) = ([0u32; L], [0u32; L]);
+        for ((rowa, rowb), &k) in ra.iter().zip(&rb).zip(weights).take(live) {
+            let va: &[u32; L] = rowa[x..x + L].try_into().unwrap();
+            let vb: &[u32; L] = rowb[x..x + L].try_into().unwrap();
+            for i in 0..L {
+                a[i] += k * va[i];
+                b[i] += k * vb[i];
+            }
+        }
+        let rc: &[f32; L] = recip[x..x + L].try_into().unwrap();
+        let pv: &[u16; L] = p[x..x + L].try_into().unwrap();
+        let o: &mut [u16; L] = (&mut out[x..x + L]).try_into().unwrap();
+        for i in 0..L {
+            let (cl, pcl) = (normalise_f32(a[i], rc[i]), normalise_f32(b[i], rc[i]));
+            o[i] = ratio_pixel(pv[i], pcl, cl, floor, max);
+        }
+        x += L;
+    }
+    for x in x..w {
+        let (mut a, mut b) = (0u32, 0u32);
+        for ((rowa, rowb), &k) in ra.iter().zip(&rb).zip(weights).take(live) {
+            a += k * rowa[x];
+            b += k * rowb[x];
+        }
+        let (cl, pcl) = (normalise_f32(a, recip[x]), normalise_f32(b, recip[x]));
+        out[x] = ratio_pixel(p[x], pcl, cl, floor, max);
+    }
+}
+
+multiversion! {
+    fn restore_row(
+        rows_a: &[&[u32]],
+        rows_b: &[&[u32]],
+        weights: &[u32],
+        recip: &[f32],
+        p: &[u16],
+        floor: u16,
+        max: u16,
+        out: &mut [u16],
+    ) {
+        restore_body(rows_a, rows_b, weights, recip, p, floor, max, out)
+    }
+}
+
+/// Steps 2 (for colour `c`), 4 and 5 in one pass per row: `C_low` from the black-subtracted
+/// mosaic `raw` and `P_c,low` from `p_high` over the same sites and weights, then
+/// `C_high = P_high / P_c,low * C_low`, written once into `out` (the rows `rows`). The same
+/// numbers as running the three steps apart (the per-pixel reference), without the round trip
+/// of `C_low` through memory. Not usable with the median, which must see all of `C_low` first.
+#[allow(clippy::too_many_arguments)]
+pub fn restore_rows(
+    isa: Isa,
+    layout: &Layout,
+    table: &ClassRows,
+    c: Channel,
+    raw: &Plane<u16>,
+    p_high: &Plane<u16>,
+    rows: Range<usize>,
+    floor: u16,
+    max: u16,
+    out: &mut [u16],
+    scratch: &mut InterpScratch,
+) {
+    let (w, h) = (raw.width(), raw.height());
+    let tile = &layout.tile;
+    let tent = layout.tents[c.index()];
+    let r = tent.reach() as usize;
+    let pixel = |x: usize, y: usize| {
+        let cl = normconv_pixel(raw, tile, c, tent, x, y);
+        let pcl = normconv_pixel(p_high, tile, c, tent, x, y);
+        ratio_pixel(p_high.row(y)[x], pcl, cl, floor, max)
+    };
+    let ring = scratch.ring;
+    let fast =
+        isa != Isa::Scalar && w > 2 * r && (1..=MAX_FAST_REACH).contains(&r) && r <= ring / 2;
+    if !fast {
+        for y in rows.clone() {
+            let orow = &mut out[(y - rows.start) * w..(y - rows.start + 1) * w];
+            for (x, o) in orow.iter_mut().enumerate() {
+                *o = pixel(x, y);
+            }
+        }
+        return;
+    }
+    let mut next = rows.start.saturating_sub(r);
+    for y in rows.clone() {
+        while next <= (y + r).min(h - 1) {
+            let slot = next % ring;
+            let m = table.mask(c, next);
+            let live = table.row_has_sites(c, next);
+            scratch.live[slot] = live;
+            if live {
+                let ha = &mut scratch.hsum[slot * w..(slot + 1) * w];
+                let hb = &mut scratch.hsum_p[slot * w..(slot + 1) * w];
+                let (sa, sb) = (raw.row(next), p_high.row(next));
+                match r {
+                    1 => (hsum_r1(isa, sa, m, ha), hsum_r1(isa, sb, m, hb)),
+                    2 => (hsum_r2(isa, sa, m, ha), hsum_r2(isa, sb, m, hb)),
+                    _ => (hsum_r3(isa, sa, m, ha), hsum_r3(isa, sb, m, hb)),
+                };
+            }
+            next += 1;
+        }
+        let mut wa: [&[u32]; MAX_WINDOW] = [&[]; MAX_WINDOW];
+        let mut wb: [&[u32]; MAX_WINDOW] = [&[]; MAX_WINDOW];
+        let mut weights = [0u32; MAX_WINDOW];
+        let mut live = 0;
+        for i in 0..=2 * r {
+            let slot = (y + i).saturating_sub(r).min(h - 1) % ring;
+            if scratch.live[slot] {
+                wa[live] = &scratch.hsum[slot * w..(slot + 1) * w];
+                wb[live] = &scratch.hsum_p[slot * w..(slot + 1) * w];
+                weights[live] = tent.weight(i as isize - r as isize);
+                live += 1;
+            }
+        }
+        let key = table.key(r, y);
+        let orow = &mut out[(y - rows.start) * w..(y - rows.start + 1) * w];
+        let (recip, p) = (table.recip(c, key), p_high.row(y));
+        restore_row(
+            isa,
+            &wa[..live],
+            &wb[..live],
+            &weights[..live],
+            recip,
+            p,
+            floor,
+            max,
             orow,
         );
         for &x in table.empty(c, key) {

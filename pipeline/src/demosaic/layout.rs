@@ -26,7 +26,10 @@ pub fn recip_of(den: u32) -> f32 {
 /// slower: x86 has no 32x32->64 lane multiply beyond the even-lane `pmuludq`.)
 #[inline(always)]
 pub fn normalise_f32(num: u32, recip: f32) -> u16 {
-    let q = (num as f32 * recip + 0.5).min(65535.0);
+    // `num < 2^24`, so the signed conversion is exact and a single instruction per lane.
+    let q = (num as i32) as f32 * recip + 0.5;
+    // A plain compare (not `f32::min`, whose NaN rule costs extra instructions; q is never NaN).
+    let q = if q < 65535.0 { q } else { 65535.0 };
     // SAFETY: q is in [0.5, 65535] (num >= 0, recip > 0, capped), so the truncation to i32 is
     // defined; the unchecked form vectorises without saturation fix-ups.
     unsafe { q.to_int_unchecked::<i32>() as u16 }
@@ -60,7 +63,7 @@ pub struct Layout {
     pub den: [[u32; 16]; 4],
     /// For each tile phase `py * n + px`, the offsets of the nearest same-channel sites (at
     /// least four) that bound a sample in the impulse filter.
-    pub neighbours: [heapless::Vec<(i8, i8), 8>; 16],
+    pub neighbours: [heapless::Vec<(i8, i8), MAX_NEIGHBOURS>; 16],
 }
 
 impl Layout {
@@ -144,9 +147,15 @@ fn interior_den(tile: &CfaTile, c: Channel, tent: Tent) -> [u32; 16] {
     out
 }
 
+/// Most neighbours one sample is bounded by: a ring of up to eight plus four axial sites.
+pub const MAX_NEIGHBOURS: usize = 12;
+
 /// Offsets of the nearest sites of the same channel as phase (px, py): all sites at the
-/// smallest distances, taken ring by ring until there are at least four.
-fn nearest_same(tile: &CfaTile, px: usize, py: usize) -> heapless::Vec<(i8, i8), 8> {
+/// smallest distances, taken ring by ring until there are at least four, plus the nearest
+/// same-channel site in each axial direction (+x, -x, +y, -y). The axial ones matter: on the
+/// sparse tile the nearest rings are diagonal only, and a one-pixel horizontal or vertical
+/// line would otherwise have no neighbour on the line and be clamped away.
+fn nearest_same(tile: &CfaTile, px: usize, py: usize) -> heapless::Vec<(i8, i8), MAX_NEIGHBOURS> {
     let n = tile.size() as isize;
     let c = tile.channel_at(px, py);
     let mut cands: heapless::Vec<(i32, i8, i8), 128> = heapless::Vec::new();
@@ -174,6 +183,19 @@ fn nearest_same(tile: &CfaTile, px: usize, py: usize) -> heapless::Vec<(i8, i8),
                 break;
             }
             i += 1;
+        }
+    }
+    // A tile repeats every n pixels, so each axis meets the channel again within n steps.
+    for (ax, ay) in [(1isize, 0isize), (-1, 0), (0, 1), (0, -1)] {
+        if let Some(k) = (1..=n).find(|&k| {
+            let x = (px as isize + ax * k + 4 * n) as usize;
+            let y = (py as isize + ay * k + 4 * n) as usize;
+            tile.channel_at(x, y) == c
+        }) {
+            let off = ((ax * k) as i8, (ay * k) as i8);
+            if !out.contains(&off) {
+                let _ = out.push(off);
+            }
         }
     }
     out
@@ -223,10 +245,29 @@ mod tests {
                 }
             }
         }
-        // P sites of the sparse tile: the four diagonals.
+        // P sites of the sparse tile: the four diagonals and the four axial P sites at 2.
         let l = Layout::new(CfaTile::default()).unwrap();
         let mut d: Vec<_> = l.neighbours[0].iter().copied().collect();
         d.sort();
-        assert_eq!(d, vec![(-1, -1), (-1, 1), (1, -1), (1, 1)]);
+        let want = vec![
+            (-2, 0),
+            (-1, -1),
+            (-1, 1),
+            (0, -2),
+            (0, 2),
+            (1, -1),
+            (1, 1),
+            (2, 0),
+        ];
+        assert_eq!(d, want);
+        // Every phase has a neighbour on each axis (so 1 px lines are kept).
+        for ph in 0..16 {
+            for axis in [(1, 0), (-1, 0), (0, 1), (0, -1)] {
+                let on_axis = l.neighbours[ph]
+                    .iter()
+                    .any(|&(dx, dy)| (dx.signum(), dy.signum()) == axis && (dx == 0 || dy == 0));
+                assert!(on_axis, "phase {ph} lacks a neighbour along {axis:?}");
+            }
+        }
     }
 }

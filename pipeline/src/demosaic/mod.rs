@@ -29,7 +29,7 @@ use crate::frame::MosaicView;
 use crate::isa::Isa;
 use crate::planes::{Plane, Rgbp};
 use impulse::{impulse_rows, ImpulseRows};
-use interp::{normconv_rows, ClassRows, InterpScratch};
+use interp::{normconv_rows, restore_rows, ClassRows, InterpScratch};
 use layout::Layout;
 use median::{median7_rows, Median7Scratch};
 use rayon::prelude::*;
@@ -286,6 +286,10 @@ impl Demosaicer {
             )
         });
 
+        // Without a median between them, the paper method runs steps 2 (colour), 4 and 5 fused
+        // per colour below; stage 2 then only builds P_high.
+        let fused = cfg.method == Method::Paper && pre_median.is_none();
+
         // Stage 2: P_high (own sites kept) and C_low of each colour, into the output planes or,
         // when a median follows, into the pre-median planes.
         {
@@ -293,7 +297,8 @@ impl Demosaicer {
                 Some(pre) => pre,
                 None => &mut *out,
             };
-            for c in Channel::ALL {
+            let classes: &[Channel] = if fused { &[Channel::P] } else { &Channel::ALL };
+            for &c in classes {
                 let plane = interp_target.plane_mut(c).data_mut();
                 for_bands(parallel, bands, plane, w, |band, rows| {
                     let keep = c == Channel::P;
@@ -329,8 +334,21 @@ impl Demosaicer {
             }
         }
 
-        // Stages 4-5 (paper method): P_c,low from P_high at the c sites, then the ratio.
-        if cfg.method == Method::Paper {
+        // Stages 2 (colour), 4 and 5 fused: C_low and P_c,low over the same sites, then the ratio.
+        if fused {
+            let [r, g, b, p] = &mut out.planes;
+            let p: &Plane<u16> = p;
+            for (c, plane) in [(Channel::R, r), (Channel::G, g), (Channel::B, b)] {
+                for_bands(parallel, bands, plane.data_mut(), w, |band, rows| {
+                    let (r, floor) = (band.rows.clone(), cfg.ratio_floor);
+                    let scratch = &mut band.interp;
+                    restore_rows(
+                        cfg.isa, layout, phases, c, raw, p, r, floor, max, rows, scratch,
+                    )
+                });
+            }
+        } else if cfg.method == Method::Paper {
+            // Stages 4-5 after the median: P_c,low from P_high at the c sites, then the ratio.
             let [r, g, b, p] = &mut out.planes;
             let p: &Plane<u16> = p;
             for (c, plane) in [(Channel::R, r), (Channel::G, g), (Channel::B, b)] {

@@ -12,7 +12,9 @@ use super::simd::multiversion;
 #[inline(always)]
 pub fn ratio_pixel(p_high: u16, p_c_low: u16, c_low: u16, floor: u16, max: u16) -> u16 {
     // Branch-free so the row loop vectorises: divide by at least 1, then select.
-    let v = ((p_high as f32 * c_low as f32) / p_c_low.max(1) as f32 + 0.5).min(max as f32);
+    let v = (p_high as f32 * c_low as f32) / p_c_low.max(1) as f32 + 0.5;
+    // A plain compare rather than `f32::min` (whose NaN rule costs instructions; v is finite).
+    let v = if v < max as f32 { v } else { max as f32 };
     // SAFETY: v is in [0.5, 65535] (non-negative operands, a divisor of at least 1, capped at
     // `max`), so truncation to i32 is defined; the unchecked form lets the loop vectorise.
     let restored = unsafe { v.to_int_unchecked::<i32>() } as u16;

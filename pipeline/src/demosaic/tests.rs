@@ -229,7 +229,7 @@ fn fixed_demosaic_checksum_is_the_same_on_every_architecture() {
     println!("{sums:x?}");
     for &(denoise, isa, hash) in &sums {
         let want = match denoise {
-            Denoise::Impulse => 0xaf40_3fcc_f5b0_1ccc,
+            Denoise::Impulse => 0xfdfd_9fd4_9de3_2b02,
             Denoise::Median7 => 0xe1ed_774d_1754_ae45,
             Denoise::None => 0xff3d_d8b8_a6ae_50bd,
         };
