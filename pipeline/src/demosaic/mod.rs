@@ -119,9 +119,10 @@ struct Band {
     p_c_low: Vec<u16>,
 }
 
-/// Rows per band when running in parallel: bands of about 32 rows keep a band's working set in
-/// L2 and give rayon enough pieces to balance two to eight cores.
-const BAND_ROWS: usize = 32;
+/// Rows per band when running in parallel: 64 rows keep the halo a band recomputes (up to 2 x 3
+/// rows of horizontal sums) under 10% and still give rayon a dozen pieces of a 736-row frame to
+/// balance two to eight cores.
+const BAND_ROWS: usize = 64;
 
 /// The demosaic stage, sized for one geometry and tile, owning all of its scratch.
 pub struct Demosaicer {
@@ -338,15 +339,16 @@ impl Demosaicer {
         if fused {
             let [r, g, b, p] = &mut out.planes;
             let p: &Plane<u16> = p;
-            for (c, plane) in [(Channel::R, r), (Channel::G, g), (Channel::B, b)] {
-                for_bands(parallel, bands, plane.data_mut(), w, |band, rows| {
+            // One task per band for all three colours: one barrier instead of three.
+            for_bands3(parallel, bands, [r, g, b], w, |band, planes| {
+                for (c, rows) in Channel::COLOURS.into_iter().zip(planes) {
                     let (r, floor) = (band.rows.clone(), cfg.ratio_floor);
                     let scratch = &mut band.interp;
                     restore_rows(
                         cfg.isa, layout, phases, c, raw, p, r, floor, max, rows, scratch,
                     )
-                });
-            }
+                }
+            });
         } else if cfg.method == Method::Paper {
             // Stages 4-5 after the median: P_c,low from P_high at the c sites, then the ratio.
             let [r, g, b, p] = &mut out.planes;
@@ -370,6 +372,38 @@ impl Demosaicer {
                     ratio::ratio_row(cfg.isa, p_rows, pcl, rows, cfg.ratio_floor, max);
                 });
             }
+        }
+    }
+}
+
+/// Like [`for_bands`] with the band's rows of three planes at once.
+fn for_bands3<F>(
+    parallel: bool,
+    bands: &mut [Band],
+    planes: [&mut Plane<u16>; 3],
+    width: usize,
+    f: F,
+) where
+    F: Fn(&mut Band, [&mut [u16]; 3]) + Sync,
+{
+    let chunk = bands[0].rows.len() * width;
+    let [a, b, c] = planes;
+    let (a, b, c) = (a.data_mut(), b.data_mut(), c.data_mut());
+    if parallel {
+        bands
+            .par_iter_mut()
+            .zip(a.par_chunks_mut(chunk))
+            .zip(b.par_chunks_mut(chunk))
+            .zip(c.par_chunks_mut(chunk))
+            .for_each(|(((band, a), b), c)| f(band, [a, b, c]));
+    } else {
+        for (((band, a), b), c) in bands
+            .iter_mut()
+            .zip(a.chunks_mut(chunk))
+            .zip(b.chunks_mut(chunk))
+            .zip(c.chunks_mut(chunk))
+        {
+            f(band, [a, b, c]);
         }
     }
 }
