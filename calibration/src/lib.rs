@@ -19,6 +19,7 @@ pub mod fit;
 pub mod format;
 pub mod linalg;
 pub mod response;
+pub mod scene;
 pub mod sensor;
 pub mod spectra;
 

@@ -12,6 +12,7 @@
 //!   equal to it on random inputs;
 //! - bad input is an error value ([`error::PipelineError`]), never a panic.
 
+pub mod alloc_count;
 pub mod cfa;
 pub mod color;
 pub mod demosaic;
@@ -19,8 +20,10 @@ pub mod error;
 pub mod frame;
 pub mod isa;
 pub mod model;
+pub mod pipeline;
 pub mod planes;
 pub mod radiance;
+pub mod render;
 
 pub use cfa::{CfaTile, Channel};
 pub use error::PipelineError;

@@ -2,38 +2,13 @@
 //! the system one, and 100 push + merge + LMSR calls (both the two-pass and the fused path)
 //! after warm-up, serial (`threads = 1`, so rayon is never called).
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicUsize, Ordering};
-
+use mesopic_pipeline::alloc_count::{thread_allocations, CountingAllocator};
 use mesopic_pipeline::color::{ColorTransform, Mat4};
 use mesopic_pipeline::radiance::{ExposureWindow, HdrMerger, Response};
 use mesopic_pipeline::{FrameMeta, Plane, Rgbp};
 
-/// Counts every allocation and reallocation, then defers to the system allocator.
-struct Counting;
-
-static ALLOCS: AtomicUsize = AtomicUsize::new(0);
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::SeqCst);
-        System.alloc(layout)
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        System.dealloc(ptr, layout)
-    }
-    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::SeqCst);
-        System.alloc_zeroed(layout)
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::SeqCst);
-        System.realloc(ptr, layout, new_size)
-    }
-}
-
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static ALLOCATOR: CountingAllocator = CountingAllocator;
 
 #[test]
 fn push_merge_and_lmsr_allocate_nothing_after_warm_up() {
@@ -95,12 +70,12 @@ fn push_merge_and_lmsr_allocate_nothing_after_warm_up() {
     for n in 0..6 {
         step(n);
     }
-    let before = ALLOCS.load(Ordering::SeqCst);
+    let before = thread_allocations();
     let mut sink = 0u32;
     for n in 6..106 {
         sink += u32::from(step(n));
     }
-    let after = ALLOCS.load(Ordering::SeqCst);
+    let after = thread_allocations();
     assert_eq!(after - before, 0, "allocations in 100 frames (sink {sink})");
     assert!(
         rgbp.planes[3].data().iter().any(|&v| v > 0.0),

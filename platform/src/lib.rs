@@ -1,10 +1,25 @@
 //! # mesopic-platform
 //!
-//! The hardware boundary of mesopic: camera sources (V4L2, libcamera, Aravis GigE), GPIO lines,
-//! display and record sinks, recorded-clip replay and the virtual RGBP camera, each behind the
-//! same small traits so the pipeline never knows which it is fed by.
+//! The hardware boundary of mesopic: frame sources, recordings and the virtual RGBP camera, each
+//! behind the same small traits so the pipeline never knows which it is fed by.
 //!
-//! Nothing lives here yet: the traits and backends arrive with the live-backend issue. What this
-//! crate holds today is the re-export of the frame types every backend will produce.
+//! - [`source`]: the [`FrameSource`] trait (embedded-hal style, with an [`ErrorKind`] generic
+//!   code can act on), the caller-owned [`RawFrameBuf`], brackets and stream statistics.
+//! - [`recording`]: MCAP clips: [`recording::ClipWriter`], [`recording::ClipReader`] (also a
+//!   frame source), the channel schemas (documented in `platform/README.md`).
+//! - [`virtual_camera`]: a physically based RGBP camera: spectral scenes rendered once per
+//!   light through the simulated sensor, scaled per frame, with noise, brackets and the
+//!   paper's scenarios.
+//!
+//! Camera backends (Aravis, V4L2, libcamera), GPIO and display sinks arrive with the
+//! live-backend issue and implement the same traits.
+
+pub mod recording;
+pub mod source;
+pub mod virtual_camera;
 
 pub use mesopic_pipeline::{FrameMeta, MosaicView};
+pub use source::{
+    BracketEntry, BracketSchedule, Error, ErrorKind, ErrorType, FrameFormat, FrameInfo,
+    FrameSource, RawFrameBuf, SourceError, StreamStats, MAX_BRACKET,
+};

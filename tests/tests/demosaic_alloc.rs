@@ -3,56 +3,24 @@
 //! `threads = 1`, one warm-up frame, then exactly zero allocations over 20 `process` calls.
 //! With `threads = 2` (a rayon pool) allocations per frame are measured and printed only.
 //!
-//! This file holds a single test, so that no other test thread allocates while the counter is
-//! armed; nothing is printed while it is armed (printing allocates).
+//! The serial case counts the test's own thread only (`thread_allocations`), so the test
+//! harness's threads cannot disturb it; nothing is printed while counting (printing allocates).
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
-
+use mesopic_pipeline::alloc_count::{allocations, thread_allocations, CountingAllocator};
 use mesopic_pipeline::demosaic::{DemosaicConfig, Demosaicer, Denoise, Method};
 use mesopic_pipeline::{CfaTile, MosaicView, Rgbp};
 use mesopic_tests::scenes::{
     mosaic, resolution_chart, BIT_DEPTH, BLACK, CHART_HEIGHT, CHART_WIDTH, WHITE,
 };
 
-/// Counts every allocation and reallocation while armed, then defers to the system allocator.
-struct Counting;
-
-static ARMED: AtomicBool = AtomicBool::new(false);
-static ALLOCS: AtomicUsize = AtomicUsize::new(0);
-
-fn count() {
-    if ARMED.load(Ordering::SeqCst) {
-        ALLOCS.fetch_add(1, Ordering::SeqCst);
-    }
-}
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        count();
-        System.alloc(layout)
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        System.dealloc(ptr, layout)
-    }
-    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
-        count();
-        System.alloc_zeroed(layout)
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        count();
-        System.realloc(ptr, layout, new_size)
-    }
-}
-
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static ALLOCATOR: CountingAllocator = CountingAllocator;
 
 /// Frames counted after the warm-up: the task's 20.
 const FRAMES: usize = 20;
 
 /// Allocations over [`FRAMES`] `process` calls after one warm-up frame.
-fn allocations(raw: &[u16], method: Method, denoise: Denoise, threads: usize) -> usize {
+fn allocations_over_frames(raw: &[u16], method: Method, denoise: Denoise, threads: usize) -> usize {
     let (w, h) = (CHART_WIDTH, CHART_HEIGHT);
     let view = MosaicView::new(raw, w, h, w, BIT_DEPTH, BLACK, WHITE).unwrap();
     let cfg = DemosaicConfig {
@@ -64,13 +32,18 @@ fn allocations(raw: &[u16], method: Method, denoise: Denoise, threads: usize) ->
     let mut d = Demosaicer::new(w, h, CfaTile::default(), cfg).unwrap();
     let mut out = Rgbp::new(w, h);
     d.process(&view, &mut out).unwrap();
-    ALLOCS.store(0, Ordering::SeqCst);
-    ARMED.store(true, Ordering::SeqCst);
+    // One thread: count this thread only (the test harness's threads may allocate meanwhile);
+    // more: every thread, since rayon's workers do the work.
+    let count = if threads == 1 {
+        thread_allocations
+    } else {
+        allocations
+    };
+    let before = count();
     for _ in 0..FRAMES {
         d.process(&view, &mut out).unwrap();
     }
-    ARMED.store(false, Ordering::SeqCst);
-    let n = ALLOCS.load(Ordering::SeqCst);
+    let n = (count() - before) as usize;
     // The output is used, so the frames cannot be optimised away; and the chart is not black.
     assert!(out.planes[3].data().iter().any(|&v| v > 0));
     n
@@ -83,8 +56,16 @@ fn process_allocates_nothing_per_frame_with_one_thread() {
     let mut pooled = Vec::new();
     for method in [Method::Paper, Method::Bilinear] {
         for denoise in [Denoise::Impulse, Denoise::Median7, Denoise::None] {
-            serial.push((method, denoise, allocations(&raw, method, denoise, 1)));
-            pooled.push((method, denoise, allocations(&raw, method, denoise, 2)));
+            serial.push((
+                method,
+                denoise,
+                allocations_over_frames(&raw, method, denoise, 1),
+            ));
+            pooled.push((
+                method,
+                denoise,
+                allocations_over_frames(&raw, method, denoise, 2),
+            ));
         }
     }
     for &(method, denoise, n) in &serial {

@@ -10,7 +10,10 @@ mod cmd {
     pub mod adaptation;
     pub mod calibrate;
     pub mod demosaic;
+    pub mod inspect;
     pub mod plot;
+    pub mod simulate;
+    pub mod still;
 }
 
 /// mesopic: what a viewer would see in the dark.
@@ -32,6 +35,12 @@ enum Command {
     Plot(cmd::plot::PlotCommand),
     /// Calibration fits: spectral (A, M), response (Debevec & Malik), scale.
     Calibrate(cmd::calibrate::CalibrateArgs),
+    /// Render a bracket of raw stills as a viewer in a given adaptation state would see it.
+    Still(cmd::still::StillArgs),
+    /// Film a scenario with the virtual RGBP camera into an MCAP clip.
+    Simulate(cmd::simulate::SimulateArgs),
+    /// What a clip holds: frames, size, duration, exposures, drops, channels.
+    Inspect(cmd::inspect::InspectArgs),
 }
 
 fn main() -> ExitCode {
@@ -41,6 +50,9 @@ fn main() -> ExitCode {
         Command::Adaptation(a) => cmd::adaptation::run(a),
         Command::Plot(p) => cmd::plot::run(p),
         Command::Calibrate(c) => cmd::calibrate::run(c),
+        Command::Still(s) => cmd::still::run(s),
+        Command::Simulate(a) => cmd::simulate::run(a),
+        Command::Inspect(a) => cmd::inspect::run(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -1,0 +1,554 @@
+//! The whole per-frame pipeline: raw exposure in, display RGB8 out (architecture.md, "Data
+//! flow of one frame").
+//!
+//! [`Pipeline::process`] = [`Pipeline::push_exposure`] (demosaic the incoming exposure, push
+//! it into the exposure window) + [`Pipeline::render`] (HDR merge fused with RGBP -> LMSR and
+//! Y, goal histograms, adaptation step from the frame timestamps, both renderings, tone
+//! mapping, kappa, RGB8). A still with several exposures pushes each and renders once.
+//!
+//! Every buffer is made in [`Pipeline::new`] from the geometry, the CFA tile and plain
+//! calibration structs ([`SensorParams`], [`DisplayParams`]); with `threads = 1` a frame
+//! allocates nothing (`tests/alloc_pipeline.rs` counts). With more threads the pipeline owns a
+//! rayon pool for the merge and render bands (the demosaicer owns its own).
+//!
+//! Clocks. Model time comes only from the frames' timestamps. Stage timings in the
+//! [`FrameReport`] use `std::time::Instant` when `measure_stages` is set: that is measurement
+//! of the machine, not model time, and never feeds back into the output.
+
+use std::time::Instant;
+
+use crate::cfa::CfaTile;
+use crate::color::ColorTransform;
+use crate::demosaic::{DemosaicConfig, Demosaicer};
+use crate::error::PipelineError;
+use crate::frame::{FrameMeta, MosaicView};
+use crate::model::adaptation::{
+    AdaptationParams, AdaptationReport, AdaptationState, Class, GoalHistogram, Thresholds,
+};
+use crate::planes::{Plane, Rgbp};
+use crate::radiance::{ExposureWindow, HdrMerger, Response};
+use crate::render::{DisplayParams, Output, RenderSettings, Renderer, View};
+
+/// The sensor as the pipeline needs it (from the calibration's `[sensor]`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SensorParams {
+    /// The camera response (linearisation per channel, saturation DN).
+    pub response: Response,
+    /// RGBP -> LMSR with the absolute scale.
+    pub color: ColorTransform,
+}
+
+/// Where the viewer starts.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub enum StartState {
+    /// Fully adapted to the first frame's own goal (a still's default: kappa = 1).
+    #[default]
+    AdaptedToGoal,
+    /// Adapted to a uniform field of `y` cd/m^2 (and `r` scotopic cd/m^2, default the D65
+    /// ratio).
+    AdaptedTo { y: f64, r: Option<f64> },
+    /// Explicit thresholds (cd/m^2, scotopic cd/m^2).
+    Explicit(Thresholds),
+}
+
+/// Settings of a [`Pipeline`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PipelineSettings {
+    /// Worker threads for every stage (1 = serial, no rayon, no allocation per frame).
+    pub threads: usize,
+    /// Exposures merged (the window's length; 1..=16).
+    pub exposures: usize,
+    /// Demosaicing (its `threads` is replaced by `threads`).
+    pub demosaic: DemosaicConfig,
+    pub adaptation: AdaptationParams,
+    /// Rendering (its `threads` is replaced by `threads`).
+    pub render: RenderSettings,
+    pub start: StartState,
+    /// Time the stages with `Instant` (see the module docs).
+    pub measure_stages: bool,
+}
+
+impl Default for PipelineSettings {
+    fn default() -> Self {
+        PipelineSettings {
+            threads: 1,
+            // A three-exposure bracket, the video case of the issue's benchmarks.
+            exposures: 3,
+            demosaic: DemosaicConfig::default(),
+            adaptation: AdaptationParams::default(),
+            render: RenderSettings::default(),
+            start: StartState::AdaptedToGoal,
+            measure_stages: false,
+        }
+    }
+}
+
+/// Wall time of each stage of one frame, microseconds (0 unless `measure_stages`).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct StageTimings {
+    pub demosaic_us: f64,
+    pub merge_us: f64,
+    pub adapt_us: f64,
+    pub render_us: f64,
+}
+
+/// What one frame did: small and `Copy`, for the tools' reports.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FrameReport {
+    /// The newest exposure's sequence number.
+    pub sequence: u64,
+    /// Exposures merged.
+    pub exposures: usize,
+    /// The viewer's thresholds after this frame's step (cd/m^2, scotopic cd/m^2).
+    pub state: Thresholds,
+    /// The goal thresholds of this frame.
+    pub goal: Thresholds,
+    /// Pixels saturated in every exposure (rendered white).
+    pub saturated_pixels: u64,
+    /// Pixels with a positive rendered luminance.
+    pub visible_pixels: u64,
+    /// Mean kappa over the visible pixels.
+    pub kappa_mean: f64,
+    /// Every clamp the adaptation step applied so far.
+    pub adaptation: AdaptationReport,
+    pub timings: StageTimings,
+}
+
+/// The per-frame pipeline, sized once.
+#[derive(Debug)]
+pub struct Pipeline {
+    width: usize,
+    height: usize,
+    settings: PipelineSettings,
+    sensor: SensorParams,
+    demosaicer: DemosaicerBox,
+    spare: Rgbp<u16>,
+    window: ExposureWindow,
+    merger: HdrMerger,
+    lmsr: Rgbp<f32>,
+    y: Plane<f32>,
+    mask: Plane<u8>,
+    cones: GoalHistogram,
+    rods: GoalHistogram,
+    state: Option<AdaptationState>,
+    last_timestamp_s: Option<f64>,
+    renderer: Renderer,
+    pool: Option<rayon::ThreadPool>,
+    last_demosaic_us: f64,
+}
+
+/// `Demosaicer` has no `Debug`; this wrapper gives the pipeline one.
+struct DemosaicerBox(Demosaicer);
+
+impl std::fmt::Debug for DemosaicerBox {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Demosaicer")
+            .field("config", self.0.config())
+            .finish()
+    }
+}
+
+fn us(t: Option<Instant>) -> f64 {
+    t.map_or(0.0, |t| t.elapsed().as_secs_f64() * 1e6)
+}
+
+impl Pipeline {
+    /// A pipeline for `width x height` mosaics with tile `cfa`.
+    pub fn new(
+        width: usize,
+        height: usize,
+        cfa: CfaTile,
+        sensor: SensorParams,
+        display: DisplayParams,
+        settings: PipelineSettings,
+    ) -> Result<Pipeline, PipelineError> {
+        let threads = settings.threads;
+        crate::radiance::bands::check_threads(threads)?;
+        sensor.response.validate()?;
+        sensor.color.validate()?;
+        settings.adaptation.validate()?;
+        let demosaicer = Demosaicer::new(
+            width,
+            height,
+            cfa,
+            DemosaicConfig {
+                threads,
+                ..settings.demosaic
+            },
+        )?;
+        let render = RenderSettings {
+            threads,
+            ..settings.render
+        };
+        let pool = if threads > 1 {
+            Some(
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .thread_name(|i| format!("mesopic-pipeline-{i}"))
+                    .build()
+                    .map_err(|e| PipelineError::value("threads", e.to_string()))?,
+            )
+        } else {
+            None
+        };
+        Ok(Pipeline {
+            width,
+            height,
+            sensor,
+            demosaicer: DemosaicerBox(demosaicer),
+            spare: Rgbp::new(width, height),
+            window: ExposureWindow::new(width, height, settings.exposures)?,
+            merger: HdrMerger::new(threads)?,
+            lmsr: Rgbp::new(width, height),
+            y: Plane::new(width, height),
+            mask: Plane::new(width, height),
+            cones: GoalHistogram::new(&settings.adaptation, Class::Cones)?,
+            rods: GoalHistogram::new(&settings.adaptation, Class::Rods)?,
+            state: None,
+            last_timestamp_s: None,
+            renderer: Renderer::new(width, height, display, render)?,
+            pool,
+            settings: PipelineSettings { render, ..settings },
+            last_demosaic_us: 0.0,
+        })
+    }
+
+    /// Frame width.
+    pub fn width(&self) -> usize {
+        self.width
+    }
+    /// Frame height.
+    pub fn height(&self) -> usize {
+        self.height
+    }
+    /// The settings in force.
+    pub fn settings(&self) -> &PipelineSettings {
+        &self.settings
+    }
+    /// The last merged LMSR (model units).
+    pub fn lmsr(&self) -> &Rgbp<f32> {
+        &self.lmsr
+    }
+    /// The last merged photopic luminance Y, cd/m^2.
+    pub fn luminance(&self) -> &Plane<f32> {
+        &self.y
+    }
+    /// The last saturation mask (bit c: channel c saturated in every exposure).
+    pub fn mask(&self) -> &Plane<u8> {
+        &self.mask
+    }
+    /// The viewer's state (after the last render).
+    pub fn state(&self) -> Option<&AdaptationState> {
+        self.state.as_ref()
+    }
+    /// The renderer (display model, last frame's intermediate planes).
+    pub fn renderer(&self) -> &Renderer {
+        &self.renderer
+    }
+    /// Exposures in the window.
+    pub fn exposures(&self) -> usize {
+        self.window.len()
+    }
+
+    /// Forgets the exposures, the viewer's state (back to `settings.start`) and the tone
+    /// mapper's temporal state.
+    pub fn reset(&mut self) {
+        self.window.clear();
+        self.state = None;
+        self.last_timestamp_s = None;
+        self.renderer.reset();
+    }
+
+    /// Demosaics `raw` and pushes it into the exposure window as the newest exposure.
+    pub fn push_exposure(
+        &mut self,
+        raw: &MosaicView,
+        meta: &FrameMeta,
+    ) -> Result<(), PipelineError> {
+        let (max_dn, r_max) = (
+            raw.white_level() - raw.black_level(),
+            self.sensor.response.max_dn,
+        );
+        if max_dn != r_max {
+            return Err(PipelineError::value(
+                "mosaic.white_level",
+                format!(
+                    "white - black = {max_dn} DN, but the camera response saturates at {r_max} DN"
+                ),
+            ));
+        }
+        meta.validate()?;
+        let t = self.settings.measure_stages.then(Instant::now);
+        self.demosaicer.0.process(raw, &mut self.spare)?;
+        self.window.push_swap(&mut self.spare, *meta)?;
+        self.last_demosaic_us = us(t);
+        Ok(())
+    }
+
+    /// Merges the window, updates the goal and the viewer's state from the newest exposure's
+    /// timestamp, and renders into `out` (interleaved RGB8, `3 * width * height` bytes).
+    pub fn render(&mut self, out: &mut [u8]) -> Result<FrameReport, PipelineError> {
+        let meta = *self
+            .window
+            .newest()
+            .map(|(_, m)| m)
+            .ok_or_else(|| PipelineError::value("exposure window", "no exposure pushed yet"))?;
+        let need = 3 * self.width * self.height;
+        if out.len() != need {
+            return Err(PipelineError::geometry(
+                "output",
+                format!(
+                    "{} bytes; a {}x{} RGB8 frame needs {need}",
+                    out.len(),
+                    self.width,
+                    self.height
+                ),
+            ));
+        }
+        match self.pool.take() {
+            Some(pool) => {
+                let r = pool.install(|| self.render_inner(&meta, out));
+                self.pool = Some(pool);
+                r
+            }
+            None => self.render_inner(&meta, out),
+        }
+    }
+
+    /// [`Pipeline::push_exposure`] then [`Pipeline::render`].
+    pub fn process(
+        &mut self,
+        raw: &MosaicView,
+        meta: &FrameMeta,
+        out: &mut [u8],
+    ) -> Result<FrameReport, PipelineError> {
+        self.push_exposure(raw, meta)?;
+        self.render(out)
+    }
+
+    /// Merges the window into relative RGBP radiance (for `--dump-rgbp`; not on the per-frame
+    /// path). `out` must have the frame's size.
+    pub fn merged_rgbp(&self, out: &mut Rgbp<f32>) -> Result<(), PipelineError> {
+        let mut mask = Plane::new(self.width, self.height);
+        self.merger
+            .merge(&self.window, &self.sensor.response, out, &mut mask)?;
+        // Absolute RGBP: the same scale that LMSR gets.
+        let s = self.sensor.color.scale;
+        for p in &mut out.planes {
+            p.data_mut().iter_mut().for_each(|v| *v *= s);
+        }
+        Ok(())
+    }
+
+    fn render_inner(
+        &mut self,
+        meta: &FrameMeta,
+        out: &mut [u8],
+    ) -> Result<FrameReport, PipelineError> {
+        let timed = self.settings.measure_stages;
+        let t = timed.then(Instant::now);
+        let merge = self.merger.merge_lmsr(
+            &self.window,
+            &self.sensor.response,
+            &self.sensor.color,
+            &mut self.lmsr,
+            &mut self.y,
+            &mut self.mask,
+        )?;
+        let merge_us = us(t);
+
+        let t = timed.then(Instant::now);
+        self.cones.reset();
+        self.rods.reset();
+        let r_plane = self.lmsr.planes[3].data();
+        for ((&yv, &rv), &m) in self.y.data().iter().zip(r_plane).zip(self.mask.data()) {
+            if m != 0 {
+                self.cones.add_saturated();
+                self.rods.add_saturated();
+            } else {
+                self.cones.add(yv);
+                self.rods.add(rv);
+            }
+        }
+        let goal = Thresholds {
+            cones: self.cones.goal(),
+            rods: self.rods.goal(),
+        };
+        let p = &self.settings.adaptation;
+        let ts = meta.timestamp_ns as f64 * 1e-9;
+        let state = match self.state.as_mut() {
+            Some(s) => s,
+            None => {
+                let s = match self.settings.start {
+                    StartState::AdaptedToGoal => {
+                        AdaptationState::explicit(p, goal.cones, goal.rods)?
+                    }
+                    StartState::AdaptedTo { y, r } => AdaptationState::adapted_to(p, y, r)?,
+                    StartState::Explicit(t) => AdaptationState::explicit(p, t.cones, t.rods)?,
+                };
+                self.state.insert(s)
+            }
+        };
+        state.advance_to(p, goal, ts);
+        let now = state.thresholds();
+        let adaptation = state.report;
+        let dt = self.last_timestamp_s.map(|prev| (ts - prev).max(0.0));
+        self.last_timestamp_s = Some(ts);
+        let adapt_us = us(t);
+
+        let t = timed.then(Instant::now);
+        let view = View { now, goal };
+        let rep = self.renderer.render(
+            &self.lmsr,
+            &self.y,
+            &self.mask,
+            &view,
+            dt,
+            Output::Rgb8(out),
+        )?;
+        let render_us = us(t);
+        Ok(FrameReport {
+            sequence: meta.sequence,
+            exposures: merge.exposures,
+            state: now,
+            goal,
+            saturated_pixels: merge.saturated_pixels as u64,
+            visible_pixels: rep.visible_pixels,
+            kappa_mean: rep.kappa_mean,
+            adaptation,
+            timings: StageTimings {
+                demosaic_us: self.last_demosaic_us,
+                merge_us,
+                adapt_us,
+                render_us,
+            },
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::color::Mat4;
+
+    /// A flat RGBP scene through the identity sensor: every colour site `c` DN, P sites `p`.
+    fn mosaic(w: usize, h: usize, c: u16, p: u16) -> Vec<u16> {
+        let tile = CfaTile::default();
+        (0..w * h)
+            .map(|i| {
+                if tile.channel_at(i % w, i / w) == crate::cfa::Channel::P {
+                    p
+                } else {
+                    c
+                }
+            })
+            .collect()
+    }
+
+    fn pipeline(start: StartState) -> Pipeline {
+        let sensor = SensorParams {
+            response: Response::linear(4095).unwrap(),
+            color: ColorTransform::new(Mat4::IDENTITY, 1.0).unwrap(),
+        };
+        let settings = PipelineSettings {
+            start,
+            exposures: 2,
+            ..PipelineSettings::default()
+        };
+        Pipeline::new(
+            16,
+            8,
+            CfaTile::default(),
+            sensor,
+            DisplayParams::default(),
+            settings,
+        )
+        .unwrap()
+    }
+
+    fn meta(seq: u64, t_s: f64, exposure_s: f64) -> FrameMeta {
+        FrameMeta {
+            sequence: seq,
+            timestamp_ns: (t_s * 1e9) as u64,
+            exposure_s,
+            analogue_gain: 1.0,
+        }
+    }
+
+    #[test]
+    fn a_still_is_rendered_adapted_to_its_own_goal() {
+        let (w, h) = (16, 8);
+        // A consistent bracket: 500 / 1000 DN at 10 ms, 2000 / 4000 DN at 40 ms.
+        let (short, long) = (mosaic(w, h, 500, 1000), mosaic(w, h, 2000, 4000));
+        let mut p = pipeline(StartState::AdaptedToGoal);
+        let mut out = vec![0u8; 3 * w * h];
+        let v = MosaicView::packed(&short, w, h, 12).unwrap();
+        p.push_exposure(&v, &meta(0, 0.0, 0.01)).unwrap();
+        let v = MosaicView::packed(&long, w, h, 12).unwrap();
+        let rep = p.process(&v, &meta(1, 0.0, 0.04), &mut out).unwrap();
+        assert_eq!(rep.exposures, 2);
+        assert_eq!(rep.state, rep.goal);
+        assert!((rep.kappa_mean - 1.0).abs() < 1e-9);
+        assert_eq!(rep.saturated_pixels, 0);
+        // Identity sensor: L = M = S = 5e4 DN/s, R = P = 1e5, so Y = (0.689903 + 0.348322)
+        // 5e4 = 51911 and the goal is Y / sqrt(1600) = 1297.8 cd/m^2.
+        let y = (0.689903 + 0.348322) * 5e4;
+        assert!(
+            (rep.goal.cones / (y / 40.0) - 1.0).abs() < 0.02,
+            "{:?}",
+            rep.goal
+        );
+        // The merged planes are there for the dumps.
+        assert!((p.luminance().data()[0] / y as f32 - 1.0).abs() < 1e-3);
+        let mut rgbp = Rgbp::new(w, h);
+        p.merged_rgbp(&mut rgbp).unwrap();
+        assert!((rgbp.planes[3].data()[5] / 1e5 - 1.0).abs() < 1e-3);
+    }
+
+    #[test]
+    fn a_viewer_adapted_to_daylight_sees_a_dim_scene_darker_until_adapted() {
+        let (w, h) = (16, 8);
+        let raw = mosaic(w, h, 400, 800);
+        let view = MosaicView::packed(&raw, w, h, 12).unwrap();
+        // Identity sensor at 1 s: Y ~ 415 "cd/m^2"; start adapted to 1e6 cd/m^2.
+        let mut p = pipeline(StartState::AdaptedTo { y: 1e6, r: None });
+        let mut out = vec![0u8; 3 * w * h];
+        let mut first = None;
+        let mut last = 0.0;
+        for f in 0..200u64 {
+            let exposure = if f % 2 == 0 { 1.0 } else { 0.5 };
+            let rep = p
+                .process(&view, &meta(f, f as f64 * 10.0, exposure), &mut out)
+                .unwrap();
+            first.get_or_insert(rep.kappa_mean);
+            last = rep.kappa_mean;
+            assert!(rep.state.cones >= rep.goal.cones * 0.999);
+        }
+        let first = first.unwrap();
+        assert!(first < 0.5, "{first}");
+        assert!((last - 1.0).abs() < 0.01, "{last}");
+    }
+
+    #[test]
+    fn bad_input_is_an_error_value() {
+        let (w, h) = (16, 8);
+        let mut p = pipeline(StartState::AdaptedToGoal);
+        let mut out = vec![0u8; 3 * w * h];
+        // Nothing pushed yet.
+        assert!(p.render(&mut out).is_err());
+        let raw = mosaic(w, h, 1, 2);
+        // A mosaic of another size.
+        let small = MosaicView::packed(&raw[..w * 4], w, 4, 12).unwrap();
+        assert!(p.push_exposure(&small, &meta(0, 0.0, 0.01)).is_err());
+        // Levels that disagree with the response.
+        let other = MosaicView::packed(&raw, w, h, 16).unwrap();
+        assert!(p.push_exposure(&other, &meta(0, 0.0, 0.01)).is_err());
+        // Duplicate exposure and zero exposure.
+        let v = MosaicView::packed(&raw, w, h, 12).unwrap();
+        p.push_exposure(&v, &meta(0, 0.0, 0.01)).unwrap();
+        assert!(p.push_exposure(&v, &meta(1, 0.0, 0.01)).is_err());
+        assert!(p.push_exposure(&v, &meta(2, 0.0, 0.0)).is_err());
+        // Short output.
+        assert!(p.render(&mut out[..10]).is_err());
+    }
+}

@@ -1,0 +1,680 @@
+//! Durand & Dorsey 2002 ("Fast bilateral filtering for the display of high-dynamic-range
+//! images") on log10 luminance, the default `hdrToLdr` (model.md section 8):
+//!
+//! ```text
+//! base   = bilateral(log10 L)     spatial sigma 2% of the image size, range sigma 0.4 log10
+//! detail = log10 L - base
+//! out    = c (base - max_base) + detail,   c = log10(5) / (max_base - min_base)
+//! ```
+//!
+//! so the base layer spans a contrast of 5:1 (its maximum at display white) and detail is
+//! kept. Units are log10 throughout (pfstmo_durand02 and OpenCV use natural logs for the same
+//! names). `c` is capped at `max_compression` (1: a low-contrast scene is not expanded).
+//!
+//! Fast bilateral: a bilateral grid (Chen, Paris & Durand 2007). Every `splat_step`-th pixel
+//! of every `splat_step`-th row is added to the nearest cell of a grid with one cell per
+//! spatial sigma and per range sigma; the grid (value sum and count) is blurred with the
+//! binomial [1 4 6 4 1] / 16 along each axis (a Gaussian of one cell); each pixel's base is the
+//! trilinear interpolation of value sum over count at its position. Its error against the
+//! brute-force bilateral ([`bilateral_reference`]) is measured in this module's tests.
+//!
+//! "Image size" is the larger side (1320 x 736: sigma 26.4 px). `min_base` and `max_base` are
+//! the 0.5% and 99.5% points of the base values of the grid's cells weighted by the samples
+//! each cell holds (a robust stand-in for Durand & Dorsey's plain minimum and maximum, which
+//! noise moves from frame to frame), and go through [`Anchor`]s, the temporally stable
+//! normalisation.
+//!
+//! Pixels whose `log_lum` is not finite (black, saturated) take no part and get gain 0.
+
+use crate::error::PipelineError;
+use crate::radiance::bands;
+
+use super::fastmath;
+use super::tonemap::{check_tau, Anchor, ToneInput, ToneMap, DEFAULT_TAU_S};
+
+/// Cells of padding around the grid on every axis: the 5-tap blur reaches two cells.
+const PAD: usize = 2;
+/// Most range cells (before padding). Why 64: 64 x 0.4 = 25.6 decades, more than any scene
+/// and sensor hold (values beyond fall into the end cells); it bounds the grid made in `new`.
+const MAX_RANGE_CELLS: usize = 64;
+/// Bins of the histogram of base values that `min_base`/`max_base` are read from, and their
+/// width (log10). Why 0.01 decade: 0.2% of the 5:1 output range per bin, far below a display
+/// code; 4096 bins span 41 decades, more than the grid's 64 range cells of 0.4 (plus padding).
+const BASE_BINS: usize = 4096;
+const BASE_BIN_LOG10: f32 = 0.01;
+/// The fraction of the pixels whose base may lie beyond `min_base` / `max_base` at each end.
+/// Why 0.5%: Durand & Dorsey take the plain minimum and maximum, which a handful of noisy or
+/// specular pixels can move from frame to frame (flicker); a 0.5% tail is too small to matter
+/// for the picture (those pixels keep their detail and clip at white or black) and makes the
+/// range a robust, count-weighted statistic.
+const BASE_TAIL: f32 = 0.005;
+/// Below this interpolated count the base is the pixel's own value (no neighbours in range).
+const MIN_WEIGHT: f32 = 1e-6;
+
+/// Settings of [`Durand`] (Durand & Dorsey 2002's parameters, in log10 units).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DurandParams {
+    /// Spatial sigma as a fraction of the larger image side (0.02).
+    pub sigma_spatial_frac: f64,
+    /// Spatial sigma in pixels; overrides the fraction when set (tests, small images).
+    pub sigma_spatial_px: Option<f64>,
+    /// Range sigma, log10 units (0.4).
+    pub sigma_range: f64,
+    /// Contrast of the compressed base layer, log10 (log10 5).
+    pub target_contrast_log10: f64,
+    /// Largest compression factor (1: never expand contrast).
+    pub max_compression: f64,
+    /// Splat every n-th pixel of every n-th row (2: a quarter of the pixels; the grid's cells
+    /// are tens of pixels wide, so subsampling changes the base by far less than 0.01 log10).
+    pub splat_step: usize,
+    /// Time constant of the base-range anchors, s.
+    pub tau_s: f64,
+}
+
+impl Default for DurandParams {
+    fn default() -> Self {
+        DurandParams {
+            sigma_spatial_frac: 0.02,
+            sigma_spatial_px: None,
+            sigma_range: 0.4,
+            target_contrast_log10: 5f64.log10(),
+            max_compression: 1.0,
+            splat_step: 2,
+            tau_s: DEFAULT_TAU_S,
+        }
+    }
+}
+
+impl DurandParams {
+    pub fn validate(&self) -> Result<(), PipelineError> {
+        let pos = |field: &'static str, v: f64| {
+            if v.is_finite() && v > 0.0 {
+                Ok(())
+            } else {
+                Err(PipelineError::value(field, format!("{v}; expected > 0")))
+            }
+        };
+        pos("durand.sigma_spatial_frac", self.sigma_spatial_frac)?;
+        if let Some(px) = self.sigma_spatial_px {
+            pos("durand.sigma_spatial_px", px)?;
+        }
+        pos("durand.sigma_range", self.sigma_range)?;
+        pos("durand.target_contrast_log10", self.target_contrast_log10)?;
+        pos("durand.max_compression", self.max_compression)?;
+        if !(1..=16).contains(&self.splat_step) {
+            return Err(PipelineError::value(
+                "durand.splat_step",
+                format!("{}; expected 1 to 16", self.splat_step),
+            ));
+        }
+        check_tau(self.tau_s)
+    }
+}
+
+/// One thread's splat: its grid and its rows.
+struct SplatJob<'a> {
+    grid: &'a mut [f32],
+    rows: std::ops::Range<usize>,
+}
+
+/// Durand & Dorsey 2002 with a bilateral grid. Buffers are made in [`Durand::new`].
+#[derive(Debug)]
+pub struct Durand {
+    params: DurandParams,
+    width: usize,
+    height: usize,
+    threads: usize,
+    /// Spatial cell size, px, and its inverse.
+    sigma_s: f32,
+    inv_sigma_s: f32,
+    inv_sigma_r: f32,
+    gx: usize,
+    gy: usize,
+    /// Range cells of this frame including padding (the z stride).
+    gz: usize,
+    /// log10 luminance at range cell `PAD`.
+    lo: f32,
+    /// Per-thread splat grids (pairs value, count), then the summed raw grid and two blur
+    /// buffers.
+    splats: Vec<Vec<f32>>,
+    raw: Vec<f32>,
+    blur_a: Vec<f32>,
+    blur_b: Vec<f32>,
+    /// Nearest spatial cell of every column / row (splat), and the lower cell and weight
+    /// (slice).
+    col_near: Vec<u32>,
+    row_near: Vec<u32>,
+    col_lo: Vec<u32>,
+    col_w: Vec<f32>,
+    /// Histogram of cell base values (count-weighted), for the base range.
+    base_hist: Vec<f32>,
+    max_anchor: Anchor,
+    min_anchor: Anchor,
+    /// This frame's `c` and `c * max_base`.
+    compression: f32,
+    offset: f32,
+    empty: bool,
+}
+
+impl Durand {
+    /// A Durand operator for `width x height` frames with row bands for `threads`.
+    pub fn new(
+        width: usize,
+        height: usize,
+        threads: usize,
+        params: DurandParams,
+    ) -> Result<Durand, PipelineError> {
+        params.validate()?;
+        bands::check_threads(threads)?;
+        if width == 0 || height == 0 {
+            return Err(PipelineError::geometry("durand.size", "the frame is empty"));
+        }
+        let sigma_s = params
+            .sigma_spatial_px
+            .unwrap_or(params.sigma_spatial_frac * width.max(height) as f64)
+            .max(1.0) as f32;
+        let inv = 1.0 / sigma_s;
+        let cells = |n: usize| ((n - 1) as f32 * inv).ceil() as usize + 1 + 2 * PAD;
+        let (gx, gy) = (cells(width), cells(height));
+        let gz_max = MAX_RANGE_CELLS + 2 * PAD;
+        let size = gx * gy * gz_max * 2;
+        let near = |i: usize| ((i as f32 * inv).round() as usize + PAD) as u32;
+        Ok(Durand {
+            params,
+            width,
+            height,
+            threads,
+            sigma_s,
+            inv_sigma_s: inv,
+            inv_sigma_r: (1.0 / params.sigma_range) as f32,
+            gx,
+            gy,
+            gz: 1 + 2 * PAD,
+            lo: 0.0,
+            splats: (0..threads).map(|_| vec![0.0; size]).collect(),
+            raw: vec![0.0; size],
+            blur_a: vec![0.0; size],
+            blur_b: vec![0.0; size],
+            col_near: (0..width).map(near).collect(),
+            row_near: (0..height).map(near).collect(),
+            col_lo: (0..width)
+                .map(|x| (x as f32 * inv).floor() as u32 + PAD as u32)
+                .collect(),
+            col_w: (0..width)
+                .map(|x| {
+                    let f = x as f32 * inv;
+                    f - f.floor()
+                })
+                .collect(),
+            base_hist: vec![0.0; BASE_BINS],
+            max_anchor: Anchor::new(params.tau_s),
+            min_anchor: Anchor::new(params.tau_s),
+            compression: 1.0,
+            offset: 0.0,
+            empty: true,
+        })
+    }
+
+    /// The spatial sigma in pixels.
+    pub fn sigma_spatial_px(&self) -> f32 {
+        self.sigma_s
+    }
+
+    /// The smoothed `(min_base, max_base)` in log10 units, once a frame has been analysed.
+    pub fn base_range(&self) -> Option<(f64, f64)> {
+        Some((self.min_anchor.value()?, self.max_anchor.value()?))
+    }
+
+    /// Writes the base layer (bilateral-filtered log10 luminance) of row `y`; pixels whose
+    /// `log_lum` is not finite get `-inf`.
+    pub fn base_row(&self, y: usize, log_lum: &[f32], out: &mut [f32]) {
+        let fy = y as f32 * self.inv_sigma_s;
+        let y0 = fy.floor() as usize + PAD;
+        let wy = fy - fy.floor();
+        let zmax = (self.gz - 1) as f32 - 1e-3;
+        let g = &self.blur_a;
+        let row0 = y0 * self.gx * self.gz * 2;
+        let row1 = (y0 + 1) * self.gx * self.gz * 2;
+        let gz2 = self.gz * 2;
+        for (x, (o, &v)) in out.iter_mut().zip(log_lum).enumerate() {
+            if !v.is_finite() || self.empty {
+                *o = f32::NEG_INFINITY;
+                continue;
+            }
+            let x0 = self.col_lo[x] as usize;
+            let wx = self.col_w[x];
+            let fz = ((v - self.lo) * self.inv_sigma_r + PAD as f32).clamp(0.0, zmax);
+            let z0 = fz as usize;
+            let wz = fz - z0 as f32;
+            let mut num = 0.0f32;
+            let mut den = 0.0f32;
+            for (row, wyy) in [(row0, 1.0 - wy), (row1, wy)] {
+                for (xi, wxx) in [(x0, 1.0 - wx), (x0 + 1, wx)] {
+                    let i = row + xi * gz2 + z0 * 2;
+                    let w_xy = wyy * wxx;
+                    let (a0, b0, a1, b1) = (g[i], g[i + 1], g[i + 2], g[i + 3]);
+                    num += w_xy * ((1.0 - wz) * a0 + wz * a1);
+                    den += w_xy * ((1.0 - wz) * b0 + wz * b1);
+                }
+            }
+            *o = if den > MIN_WEIGHT { num / den } else { v };
+        }
+    }
+
+    /// Sums the per-thread grids into `raw` and blurs it into `blur_a`.
+    fn reduce_and_blur(&mut self) {
+        let n = self.gx * self.gy * self.gz * 2;
+        let (raw, splats) = (&mut self.raw[..n], &mut self.splats);
+        raw.fill(0.0);
+        for s in splats.iter_mut() {
+            for (r, v) in raw.iter_mut().zip(&mut s[..n]) {
+                *r += *v;
+                *v = 0.0;
+            }
+        }
+        let (gx, gy, gz) = (self.gx, self.gy, self.gz);
+        // z, then x, then y: raw -> a -> b -> a.
+        blur_axis(&self.raw[..n], &mut self.blur_a[..n], gy * gx, gz, 1);
+        blur_axis(&self.blur_a[..n], &mut self.blur_b[..n], gy, gx, gz);
+        blur_axis(&self.blur_b[..n], &mut self.blur_a[..n], 1, gy, gx * gz);
+    }
+}
+
+/// [1 4 6 4 1] / 16 along one grid axis. The grid is `outer` independent blocks; each block is
+/// a line of `len` elements along the axis, and each element is `inner` consecutive (value,
+/// count) pairs (1 for the z axis, a whole z column for x, a whole x-z plane for y). Taps
+/// outside the grid count as 0 (the padding cells are empty anyway).
+fn blur_axis(src: &[f32], dst: &mut [f32], outer: usize, len: usize, inner: usize) {
+    // The binomial approximation of a Gaussian of sigma 1 cell (Chen et al. 2007).
+    const K: [f32; 5] = [1.0 / 16.0, 4.0 / 16.0, 6.0 / 16.0, 4.0 / 16.0, 1.0 / 16.0];
+    let run = inner * 2;
+    let line = len * run;
+    for o in 0..outer {
+        let s = &src[o * line..(o + 1) * line];
+        let d = &mut dst[o * line..(o + 1) * line];
+        for k in 0..len {
+            let out = &mut d[k * run..(k + 1) * run];
+            out.fill(0.0);
+            for (t, &kw) in K.iter().enumerate() {
+                let kk = k as isize + t as isize - 2;
+                if kk < 0 || kk >= len as isize {
+                    continue;
+                }
+                let inp = &s[kk as usize * run..(kk as usize + 1) * run];
+                for (a, &b) in out.iter_mut().zip(inp) {
+                    *a += kw * b;
+                }
+            }
+        }
+    }
+}
+
+impl ToneMap for Durand {
+    fn name(&self) -> &'static str {
+        "durand"
+    }
+
+    fn analyse(&mut self, input: &ToneInput<'_>) {
+        let st = input.stats;
+        if st.count == 0 || input.width != self.width || input.height != self.height {
+            self.empty = true;
+            return;
+        }
+        self.empty = false;
+        let sr = self.params.sigma_range as f32;
+        let span = ((st.log_max - st.log_min) / sr).ceil().max(0.0) as usize + 1;
+        let nz = span.min(MAX_RANGE_CELLS);
+        self.lo = st.log_max - (nz - 1) as f32 * sr;
+        self.lo = self.lo.max(st.log_min.min(st.log_max));
+        self.gz = nz + 2 * PAD;
+        // Splat: one grid per thread over its rows.
+        let step = self.params.splat_step;
+        let (w, h) = (self.width, self.height);
+        let rows = h.div_ceil(self.threads);
+        let (gx, gz, lo, inv_r) = (self.gx, self.gz, self.lo, self.inv_sigma_r);
+        let zmax = (nz - 1 + PAD) as f32;
+        let (col_near, row_near) = (&self.col_near, &self.row_near);
+        let log = input.log_lum;
+        let mut jobs: heapless::Vec<SplatJob<'_>, { bands::MAX_BANDS }> = heapless::Vec::new();
+        for (t, grid) in self.splats.iter_mut().enumerate() {
+            let r0 = (t * rows).min(h);
+            // Cannot fail: one job per thread, threads <= MAX_BANDS.
+            let _ = jobs.push(SplatJob {
+                grid,
+                rows: r0..((t + 1) * rows).min(h),
+            });
+        }
+        bands::run(&mut jobs, self.threads, |job| {
+            for y in job.rows.clone() {
+                if y % step != 0 {
+                    continue;
+                }
+                let yi = row_near[y] as usize;
+                let row = &log[y * w..(y + 1) * w];
+                for x in (0..w).step_by(step) {
+                    let v = row[x];
+                    if !v.is_finite() {
+                        continue;
+                    }
+                    let zi = ((v - lo) * inv_r + PAD as f32)
+                        .clamp(PAD as f32, zmax)
+                        .round() as usize;
+                    let i = ((yi * gx + col_near[x] as usize) * gz + zi) * 2;
+                    job.grid[i] += v;
+                    job.grid[i + 1] += 1.0;
+                }
+            }
+        });
+        drop(jobs);
+        self.reduce_and_blur();
+        // Base range: tails of the count-weighted histogram of cell base values.
+        let n = self.gx * self.gy * self.gz * 2;
+        let h0 = self.lo - (PAD as f32 + 1.0) * sr;
+        self.base_hist.fill(0.0);
+        let mut total = 0.0f32;
+        for i in (0..n).step_by(2) {
+            let count = self.raw[i + 1];
+            let den = self.blur_a[i + 1];
+            if count <= 0.0 || den <= MIN_WEIGHT {
+                continue;
+            }
+            let b = self.blur_a[i] / den;
+            let k = (((b - h0) / BASE_BIN_LOG10) as usize).min(BASE_BINS - 1);
+            self.base_hist[k] += count;
+            total += count;
+        }
+        let point = |target: f32| {
+            let mut acc = 0.0f32;
+            for (k, &c) in self.base_hist.iter().enumerate() {
+                acc += c;
+                if acc >= target {
+                    return h0 + (k as f32 + 0.5) * BASE_BIN_LOG10;
+                }
+            }
+            h0 + (BASE_BINS as f32 - 0.5) * BASE_BIN_LOG10
+        };
+        let (bmin, bmax) = (point(BASE_TAIL * total), point((1.0 - BASE_TAIL) * total));
+        let hi = self.max_anchor.update(f64::from(bmax), input.dt_s);
+        let lo = self.min_anchor.update(f64::from(bmin), input.dt_s);
+        let range = hi - lo;
+        let c = if range > 0.0 {
+            (self.params.target_contrast_log10 / range).min(self.params.max_compression)
+        } else {
+            self.params.max_compression
+        };
+        self.compression = c as f32;
+        self.offset = (c * hi) as f32;
+    }
+
+    fn gains_row(&self, y: usize, _lum: &[f32], log_lum: &[f32], out: &mut [f32]) {
+        self.base_row(y, log_lum, out);
+        let cm1 = self.compression - 1.0;
+        for g in out.iter_mut() {
+            let b = *g;
+            *g = if b.is_finite() {
+                fastmath::exp10(cm1 * b - self.offset)
+            } else {
+                0.0
+            };
+        }
+    }
+
+    fn reset(&mut self) {
+        self.max_anchor.reset();
+        self.min_anchor.reset();
+    }
+}
+
+/// The brute-force bilateral filter of a log10 plane (the reference the grid is measured
+/// against): Gaussian spatial weights of sigma `sigma_s` px truncated at 3 sigma, Gaussian
+/// range weights of sigma `sigma_r`; non-finite samples take no part and give `-inf`.
+pub fn bilateral_reference(
+    log_lum: &[f32],
+    width: usize,
+    height: usize,
+    sigma_s: f64,
+    sigma_r: f64,
+) -> Vec<f32> {
+    let r = (3.0 * sigma_s).ceil() as isize;
+    let ks: Vec<f64> = (-r..=r)
+        .map(|d| (-(d * d) as f64 / (2.0 * sigma_s * sigma_s)).exp())
+        .collect();
+    let mut out = vec![f32::NEG_INFINITY; width * height];
+    for y in 0..height as isize {
+        for x in 0..width as isize {
+            let c = log_lum[y as usize * width + x as usize];
+            if !c.is_finite() {
+                continue;
+            }
+            let (mut num, mut den) = (0.0f64, 0.0f64);
+            for dy in -r..=r {
+                let yy = y + dy;
+                if yy < 0 || yy >= height as isize {
+                    continue;
+                }
+                for dx in -r..=r {
+                    let xx = x + dx;
+                    if xx < 0 || xx >= width as isize {
+                        continue;
+                    }
+                    let v = log_lum[yy as usize * width + xx as usize];
+                    if !v.is_finite() {
+                        continue;
+                    }
+                    let dr = f64::from(v - c);
+                    let w = ks[(dy + r) as usize]
+                        * ks[(dx + r) as usize]
+                        * (-dr * dr / (2.0 * sigma_r * sigma_r)).exp();
+                    num += w * f64::from(v);
+                    den += w;
+                }
+            }
+            out[y as usize * width + x as usize] = (num / den) as f32;
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::render::tonemap::ToneStats;
+
+    /// A log10 luminance test image: a 2.5-decade step edge (a window in a dark room), a
+    /// smooth gradient, fine texture of +-0.1 decade and a few black (excluded) pixels.
+    fn scene(w: usize, h: usize) -> Vec<f32> {
+        let mut s = 99u32;
+        (0..w * h)
+            .map(|i| {
+                let (x, y) = ((i % w) as f32, (i / w) as f32);
+                s = s.wrapping_mul(1664525).wrapping_add(1013904223);
+                let noise = ((s >> 8) as f32 / 16_777_216.0 - 0.5) * 0.2;
+                if i % 997 == 0 {
+                    return f32::NEG_INFINITY;
+                }
+                let window = if x > 0.55 * w as f32 && y < 0.5 * h as f32 {
+                    2.5
+                } else {
+                    0.0
+                };
+                -1.0 + 1.5 * x / w as f32 + 0.5 * (y / h as f32 * 6.0).sin() + window + noise
+            })
+            .collect()
+    }
+
+    fn input<'a>(
+        w: usize,
+        h: usize,
+        lum: &'a [f32],
+        log: &'a [f32],
+        dt: Option<f64>,
+    ) -> ToneInput<'a> {
+        let mut stats = ToneStats::default();
+        for &v in log {
+            if v.is_finite() {
+                stats.add(v);
+            }
+        }
+        ToneInput {
+            width: w,
+            height: h,
+            lum,
+            log_lum: log,
+            stats,
+            dt_s: dt,
+            threads: 1,
+        }
+    }
+
+    fn base_errors(d: &Durand, log: &[f32], w: usize, h: usize) -> (f64, f64) {
+        let want = bilateral_reference(log, w, h, f64::from(d.sigma_spatial_px()), 0.4);
+        let mut row = vec![0.0f32; w];
+        let mut errs = Vec::new();
+        for y in 0..h {
+            d.base_row(y, &log[y * w..(y + 1) * w], &mut row);
+            for x in 0..w {
+                let (g, r) = (row[x], want[y * w + x]);
+                if r.is_finite() {
+                    errs.push(f64::from((g - r).abs()));
+                }
+            }
+        }
+        errs.sort_by(f64::total_cmp);
+        let mean = errs.iter().sum::<f64>() / errs.len() as f64;
+        (mean, errs[errs.len() * 99 / 100])
+    }
+
+    #[test]
+    fn grid_bilateral_is_close_to_the_brute_force_one() {
+        // 320 x 240, sigma 2% of 320 = 6.4 px.
+        let (w, h) = (320, 240);
+        let log = scene(w, h);
+        let lum: Vec<f32> = log.iter().map(|v| 10f32.powf(*v)).collect();
+        for step in [1, 2] {
+            let params = DurandParams {
+                splat_step: step,
+                ..DurandParams::default()
+            };
+            let mut d = Durand::new(w, h, 1, params).unwrap();
+            d.analyse(&input(w, h, &lum, &log, None));
+            let (mean, p99) = base_errors(&d, &log, w, h);
+            println!("bilateral grid (splat step {step}) vs brute force: mean |error| {mean:.4} log10, p99 {p99:.4}");
+            // Measured: mean 0.0034, p99 0.012 (step 1); 0.0052, 0.019 (step 2). The pixels
+            // next to the edge dominate the tail.
+            assert!(mean < 0.01, "mean {mean}");
+            assert!(p99 < 0.04, "p99 {p99}");
+        }
+        // The filter keeps the edge: base on either side of the window's edge differs by
+        // most of the 2.5-decade step (a plain blur of this sigma would give about half).
+        let d = {
+            let mut d = Durand::new(w, h, 1, DurandParams::default()).unwrap();
+            d.analyse(&input(w, h, &lum, &log, None));
+            d
+        };
+        let mut row = vec![0.0f32; w];
+        let y = 60;
+        d.base_row(y, &log[y * w..(y + 1) * w], &mut row);
+        let (inside, outside) = (
+            row[(0.55 * w as f32) as usize + 8],
+            row[(0.55 * w as f32) as usize - 8],
+        );
+        assert!(inside - outside > 2.2, "{inside} {outside}");
+    }
+
+    #[test]
+    fn base_is_compressed_to_the_target_contrast_and_detail_is_kept() {
+        let (w, h) = (320, 240);
+        let log = scene(w, h);
+        let lum: Vec<f32> = log.iter().map(|v| 10f32.powf(*v)).collect();
+        let mut d = Durand::new(w, h, 1, DurandParams::default()).unwrap();
+        d.analyse(&input(w, h, &lum, &log, None));
+        let (bmin, bmax) = d.base_range().unwrap();
+        // The scene's base spans about 4.5 decades (gradient, wave, window).
+        assert!(bmax - bmin > 3.5 && bmax - bmin < 5.5, "{bmin} {bmax}");
+        let mut g = vec![0.0f32; w];
+        let mut base = vec![0.0f32; w];
+        let (mut out_min, mut out_max) = (f32::INFINITY, f32::NEG_INFINITY);
+        for y in 0..h {
+            let lr = &log[y * w..(y + 1) * w];
+            d.gains_row(y, &lum[y * w..(y + 1) * w], lr, &mut g);
+            d.base_row(y, lr, &mut base);
+            for x in 0..w {
+                if !lr[x].is_finite() {
+                    assert_eq!(g[x], 0.0);
+                    continue;
+                }
+                // out = c (base - max) + detail, in log10.
+                let out = (lum[y * w + x] * g[x]).log10();
+                let c = 5f64.log10() / (bmax - bmin);
+                let want = c * (f64::from(base[x]) - bmax) + f64::from(lr[x] - base[x]);
+                assert!((f64::from(out) - want).abs() < 1e-3, "{out} {want}");
+                out_min = out_min.min(base[x]);
+                out_max = out_max.max(base[x]);
+            }
+        }
+        assert!(out_max - out_min > 3.0);
+    }
+
+    #[test]
+    fn static_noisy_scene_does_not_flicker() {
+        // The same scene with fresh noise every frame at 30 fps: the output anchor (and so
+        // every pixel's gain) must hold still. Unsmoothed, the anchor follows each frame's
+        // noisy extremes.
+        let (w, h) = (160, 120);
+        let clean = scene(w, h);
+        let jitter = |smooth: bool| {
+            let params = DurandParams {
+                tau_s: if smooth { DEFAULT_TAU_S } else { 0.0 },
+                sigma_spatial_px: Some(3.2),
+                ..DurandParams::default()
+            };
+            let mut d = Durand::new(w, h, 1, params).unwrap();
+            let mut s = 7u32;
+            let mut offsets = Vec::new();
+            for f in 0..60 {
+                let log: Vec<f32> = clean
+                    .iter()
+                    .map(|v| {
+                        s = s.wrapping_mul(1664525).wrapping_add(1013904223);
+                        v + ((s >> 8) as f32 / 16_777_216.0 - 0.5) * 0.2
+                    })
+                    .collect();
+                let lum: Vec<f32> = log.iter().map(|v| 10f32.powf(*v)).collect();
+                d.analyse(&input(w, h, &lum, &log, (f > 0).then_some(1.0 / 30.0)));
+                let (lo, hi) = d.base_range().unwrap();
+                if f >= 30 {
+                    offsets.push((lo, hi));
+                }
+            }
+            // Largest frame-to-frame change of the mapping's anchor (max base), log10.
+            offsets
+                .windows(2)
+                .map(|p| (p[1].1 - p[0].1).abs().max((p[1].0 - p[0].0).abs()))
+                .fold(0.0, f64::max)
+        };
+        let (smooth, raw) = (jitter(true), jitter(false));
+        println!("frame-to-frame anchor change: smoothed {smooth:.5}, unsmoothed {raw:.5} log10");
+        // 0.004 log10 = 0.9% luminance: under half an 8-bit sRGB code at mid grey (one code
+        // there is about 2%), with per-pixel noise of +-0.1 decade (+-26%).
+        assert!(smooth < 0.004, "{smooth}");
+        assert!(smooth < raw / 3.0, "{smooth} vs {raw}");
+    }
+
+    #[test]
+    fn bad_parameters_are_errors() {
+        let p = DurandParams::default();
+        assert!(Durand::new(
+            10,
+            10,
+            1,
+            DurandParams {
+                sigma_range: 0.0,
+                ..p
+            }
+        )
+        .is_err());
+        assert!(Durand::new(10, 10, 1, DurandParams { splat_step: 0, ..p }).is_err());
+        assert!(Durand::new(10, 10, 0, p).is_err());
+        assert!(Durand::new(0, 10, 1, p).is_err());
+    }
+}
