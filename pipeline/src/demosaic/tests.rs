@@ -274,3 +274,42 @@ fn speed_on_a_1320x736_frame_one_thread() {
         }
     }
 }
+
+#[test]
+#[ignore = "timing; run with --ignored --nocapture (criterion: cargo bench --bench demosaic)"]
+fn speed_on_a_1320x736_frame_all_threads() {
+    // The least wall time of many frames: interference from other processes only adds time,
+    // so the minimum is the figure a quiet machine gives.
+    let (w, h) = (1320, 736);
+    let threads = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1);
+    let mut rng = Rng::new(5);
+    let data: Vec<u16> = (0..w * h).map(|_| rng.below(4096)).collect();
+    let m = MosaicView::new(&data, w, h, w, 12, 64, 4095).unwrap();
+    for denoise in DENOISERS {
+        for t in [1, threads] {
+            let cfg = DemosaicConfig {
+                denoise,
+                threads: t,
+                ..Default::default()
+            };
+            let mut d = Demosaicer::new(w, h, CfaTile::default(), cfg).unwrap();
+            let mut out = Rgbp::new(w, h);
+            let mut times: Vec<f64> = (0..60)
+                .map(|_| {
+                    let t0 = std::time::Instant::now();
+                    d.process(&m, &mut out).unwrap();
+                    t0.elapsed().as_secs_f64() * 1e3
+                })
+                .collect();
+            times.sort_by(f64::total_cmp);
+            println!(
+                "demosaic {denoise:?} {} threads {t}: min {:.2} ms, median {:.2} ms (wall)",
+                Isa::detect(),
+                times[0],
+                times[30]
+            );
+        }
+    }
+}
