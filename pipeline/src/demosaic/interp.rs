@@ -330,6 +330,99 @@ multiversion! {
     fn hsum_r3(src: &[u16], mask: &[u16], out: &mut [u32]) { hsum_fixed::<3>(src, mask, out) }
 }
 
+/// The horizontal tent pass for reach `r` (1..=3).
+fn hsum(isa: Isa, r: usize, src: &[u16], mask: &[u16], out: &mut [u32]) {
+    match r {
+        1 => hsum_r1(isa, src, mask, out),
+        2 => hsum_r2(isa, src, mask, out),
+        _ => hsum_r3(isa, src, mask, out),
+    }
+}
+
+/// The vertical window of one output row: the live rows of the ring of each source (rows
+/// without sites of the class are all zero and left out) and their tent weights.
+struct Window<'a> {
+    rows: [[&'a [u32]; MAX_WINDOW]; 2],
+    weights: [u32; MAX_WINDOW],
+    live: usize,
+}
+
+/// Finishes one output row from its window: `(window, normalisation key, y, output row)`.
+type FinishRow<'f> = &'f dyn Fn(&Window, usize, usize, &mut [u16]);
+
+/// The row loop of both fast kernels. For each output row it fills the ring(s) of horizontal
+/// sums of `sources` (the second optional) up to row `y + r`, hands the window to `finish`
+/// with the row's normalisation key, and fixes up the columns whose clamped window holds no
+/// site. [`Isa::Scalar`], and tents the vector kernels do not cover, run `pixel` instead.
+#[allow(clippy::too_many_arguments)]
+fn drive_rows(
+    isa: Isa,
+    table: &ClassRows,
+    c: Channel,
+    tent: Tent,
+    sources: [Option<&Plane<u16>>; 2],
+    rows: Range<usize>,
+    out: &mut [u16],
+    scratch: &mut InterpScratch,
+    pixel: &dyn Fn(usize, usize) -> u16,
+    finish: FinishRow,
+) {
+    let Some(first) = sources[0] else { return };
+    let (w, h) = (first.width(), first.height());
+    let r = tent.reach() as usize;
+    let ring = scratch.ring;
+    let fast =
+        isa != Isa::Scalar && w > 2 * r && (1..=MAX_FAST_REACH).contains(&r) && r <= ring / 2;
+    if !fast {
+        for y in rows.clone() {
+            let orow = &mut out[(y - rows.start) * w..(y - rows.start + 1) * w];
+            for (x, o) in orow.iter_mut().enumerate() {
+                *o = pixel(x, y);
+            }
+        }
+        return;
+    }
+    // The next source row whose horizontal sums go into the ring.
+    let mut next = rows.start.saturating_sub(r);
+    for y in rows.clone() {
+        while next <= (y + r).min(h - 1) {
+            let slot = next % ring;
+            let live = table.row_has_sites(c, next);
+            scratch.live[slot] = live;
+            if live {
+                let m = table.mask(c, next);
+                let rings = [&mut scratch.hsum, &mut scratch.hsum_p];
+                for (src, hs) in sources.iter().zip(rings) {
+                    if let Some(src) = src {
+                        hsum(isa, r, src.row(next), m, &mut hs[slot * w..(slot + 1) * w]);
+                    }
+                }
+            }
+            next += 1;
+        }
+        let mut win = Window {
+            rows: [[&[]; MAX_WINDOW]; 2],
+            weights: [0; MAX_WINDOW],
+            live: 0,
+        };
+        for i in 0..=2 * r {
+            let slot = (y + i).saturating_sub(r).min(h - 1) % ring;
+            if scratch.live[slot] {
+                win.rows[0][win.live] = &scratch.hsum[slot * w..(slot + 1) * w];
+                win.rows[1][win.live] = &scratch.hsum_p[slot * w..(slot + 1) * w];
+                win.weights[win.live] = tent.weight(i as isize - r as isize);
+                win.live += 1;
+            }
+        }
+        let key = table.key(r, y);
+        let orow = &mut out[(y - rows.start) * w..(y - rows.start + 1) * w];
+        finish(&win, key, y, orow);
+        for &x in table.empty(c, key) {
+            orow[x] = pixel(x, y);
+        }
+    }
+}
+
 /// Interpolates class `c` of `src` for output `rows` into `out` (those rows, row-major).
 /// With `keep_sites`, the class's own sites keep their sample (P_highres); otherwise every
 /// pixel is the normalised convolution (C_lowres, P_c,lowres).
@@ -345,10 +438,8 @@ pub fn normconv_rows(
     out: &mut [u16],
     scratch: &mut InterpScratch,
 ) {
-    let (w, h) = (src.width(), src.height());
     let tile = &layout.tile;
     let tent = layout.tents[c.index()];
-    let r = tent.reach() as usize;
     let pixel = |x: usize, y: usize| {
         if keep_sites && tile.channel_at(x, y) == c {
             src.row(y)[x]
@@ -356,66 +447,16 @@ pub fn normconv_rows(
             normconv_pixel(src, tile, c, tent, x, y)
         }
     };
-    let ring = scratch.ring;
-    let fast =
-        isa != Isa::Scalar && w > 2 * r && (1..=MAX_FAST_REACH).contains(&r) && r <= ring / 2;
-    if !fast {
-        for y in rows.clone() {
-            let orow = &mut out[(y - rows.start) * w..(y - rows.start + 1) * w];
-            for (x, o) in orow.iter_mut().enumerate() {
-                *o = pixel(x, y);
-            }
-        }
-        return;
-    }
     let keep_all = if keep_sites { 0xFFFF } else { 0 };
-    // The next source row whose horizontal sums go into the ring.
-    let mut next = rows.start.saturating_sub(r);
-    for y in rows.clone() {
-        while next <= (y + r).min(h - 1) {
-            let slot = next % ring;
-            let hrow = &mut scratch.hsum[slot * w..(slot + 1) * w];
-            let (s, m) = (src.row(next), table.mask(c, next));
-            let live = table.row_has_sites(c, next);
-            scratch.live[slot] = live;
-            if live {
-                match r {
-                    1 => hsum_r1(isa, s, m, hrow),
-                    2 => hsum_r2(isa, s, m, hrow),
-                    _ => hsum_r3(isa, s, m, hrow),
-                }
-            }
-            next += 1;
-        }
-        let mut window: [&[u32]; MAX_WINDOW] = [&[]; MAX_WINDOW];
-        let mut weights = [0u32; MAX_WINDOW];
-        let mut live = 0;
-        for i in 0..=2 * r {
-            let sy = (y + i).saturating_sub(r).min(h - 1);
-            let slot = sy % ring;
-            if scratch.live[slot] {
-                window[live] = &scratch.hsum[slot * w..(slot + 1) * w];
-                weights[live] = tent.weight(i as isize - r as isize);
-                live += 1;
-            }
-        }
-        let key = table.key(r, y);
+    let finish = |win: &Window, key: usize, y: usize, orow: &mut [u16]| {
+        let (rows, weights) = (&win.rows[0][..win.live], &win.weights[..win.live]);
         let (recip, mask, own) = (table.recip(c, key), table.mask(c, y), src.row(y));
-        let orow = &mut out[(y - rows.start) * w..(y - rows.start + 1) * w];
-        vfinish(
-            isa,
-            &window[..live],
-            &weights[..live],
-            recip,
-            mask,
-            keep_all,
-            own,
-            orow,
-        );
-        for &x in table.empty(c, key) {
-            orow[x] = pixel(x, y);
-        }
-    }
+        vfinish(isa, rows, weights, recip, mask, keep_all, own, orow);
+    };
+    let sources = [Some(src), None];
+    drive_rows(
+        isa, table, c, tent, sources, rows, out, scratch, &pixel, &finish,
+    );
 }
 
 /// The fused colour restore: `sum k * a` and `sum k * b` over the live rows of two windows with
@@ -508,75 +549,21 @@ pub fn restore_rows(
     out: &mut [u16],
     scratch: &mut InterpScratch,
 ) {
-    let (w, h) = (raw.width(), raw.height());
     let tile = &layout.tile;
     let tent = layout.tents[c.index()];
-    let r = tent.reach() as usize;
     let pixel = |x: usize, y: usize| {
         let cl = normconv_pixel(raw, tile, c, tent, x, y);
         let pcl = normconv_pixel(p_high, tile, c, tent, x, y);
         ratio_pixel(p_high.row(y)[x], pcl, cl, floor, max)
     };
-    let ring = scratch.ring;
-    let fast =
-        isa != Isa::Scalar && w > 2 * r && (1..=MAX_FAST_REACH).contains(&r) && r <= ring / 2;
-    if !fast {
-        for y in rows.clone() {
-            let orow = &mut out[(y - rows.start) * w..(y - rows.start + 1) * w];
-            for (x, o) in orow.iter_mut().enumerate() {
-                *o = pixel(x, y);
-            }
-        }
-        return;
-    }
-    let mut next = rows.start.saturating_sub(r);
-    for y in rows.clone() {
-        while next <= (y + r).min(h - 1) {
-            let slot = next % ring;
-            let m = table.mask(c, next);
-            let live = table.row_has_sites(c, next);
-            scratch.live[slot] = live;
-            if live {
-                let ha = &mut scratch.hsum[slot * w..(slot + 1) * w];
-                let hb = &mut scratch.hsum_p[slot * w..(slot + 1) * w];
-                let (sa, sb) = (raw.row(next), p_high.row(next));
-                match r {
-                    1 => (hsum_r1(isa, sa, m, ha), hsum_r1(isa, sb, m, hb)),
-                    2 => (hsum_r2(isa, sa, m, ha), hsum_r2(isa, sb, m, hb)),
-                    _ => (hsum_r3(isa, sa, m, ha), hsum_r3(isa, sb, m, hb)),
-                };
-            }
-            next += 1;
-        }
-        let mut wa: [&[u32]; MAX_WINDOW] = [&[]; MAX_WINDOW];
-        let mut wb: [&[u32]; MAX_WINDOW] = [&[]; MAX_WINDOW];
-        let mut weights = [0u32; MAX_WINDOW];
-        let mut live = 0;
-        for i in 0..=2 * r {
-            let slot = (y + i).saturating_sub(r).min(h - 1) % ring;
-            if scratch.live[slot] {
-                wa[live] = &scratch.hsum[slot * w..(slot + 1) * w];
-                wb[live] = &scratch.hsum_p[slot * w..(slot + 1) * w];
-                weights[live] = tent.weight(i as isize - r as isize);
-                live += 1;
-            }
-        }
-        let key = table.key(r, y);
-        let orow = &mut out[(y - rows.start) * w..(y - rows.start + 1) * w];
+    let finish = |win: &Window, key: usize, y: usize, orow: &mut [u16]| {
+        let n = win.live;
+        let (ra, rb, k) = (&win.rows[0][..n], &win.rows[1][..n], &win.weights[..n]);
         let (recip, p) = (table.recip(c, key), p_high.row(y));
-        restore_row(
-            isa,
-            &wa[..live],
-            &wb[..live],
-            &weights[..live],
-            recip,
-            p,
-            floor,
-            max,
-            orow,
-        );
-        for &x in table.empty(c, key) {
-            orow[x] = pixel(x, y);
-        }
-    }
+        restore_row(isa, ra, rb, k, recip, p, floor, max, orow);
+    };
+    let sources = [Some(raw), Some(p_high)];
+    drive_rows(
+        isa, table, c, tent, sources, rows, out, scratch, &pixel, &finish,
+    );
 }
