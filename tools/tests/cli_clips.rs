@@ -4,28 +4,16 @@
 
 mod common;
 
-use common::mesopic as bin;
 use mesopic_pipeline::{CfaTile, FrameMeta};
 use mesopic_platform::recording::{ClipWriter, RecordingOptions};
 use mesopic_platform::{FrameFormat, FrameInfo, RawFrameBuf};
 use std::path::{Path, PathBuf};
 
 fn dir() -> PathBuf {
-    let d = std::env::temp_dir().join(format!("mesopic-cli-clips-{}", std::process::id()));
-    std::fs::create_dir_all(&d).unwrap();
-    d
+    common::scratch_dir("cli-clips")
 }
 
-fn run(args: &[&str]) -> (i32, String, String) {
-    let out = bin().args(args).output().unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr).to_string();
-    assert!(!stderr.contains("panicked"), "{args:?} panicked: {stderr}");
-    (
-        out.status.code().unwrap_or(-1),
-        String::from_utf8_lossy(&out.stdout).to_string(),
-        stderr,
-    )
-}
+use common::run;
 
 fn inspect_json(path: &Path) -> (serde_json::Value, String) {
     let (code, out, err) = run(&["inspect", path.to_str().unwrap(), "--json"]);

@@ -7,9 +7,7 @@ use common::mesopic as bin;
 use std::path::{Path, PathBuf};
 
 fn dir() -> PathBuf {
-    let d = std::env::temp_dir().join(format!("mesopic-cli-demosaic-{}", std::process::id()));
-    std::fs::create_dir_all(&d).unwrap();
-    d
+    common::scratch_dir("cli-demosaic")
 }
 
 /// A 16-bit PNG mosaic: a flat field, P sites at 2000 DN, colour sites at 1000 DN.
@@ -20,11 +18,10 @@ fn flat_png(path: &Path, w: u32, h: u32, value_at: impl Fn(u32, u32) -> u16) {
     img.save(path).unwrap();
 }
 
+/// (exit code, stderr) of `mesopic ARGS`.
 fn run(args: &[&str]) -> (i32, String) {
-    let out = bin().args(args).output().unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr).to_string();
-    assert!(!stderr.contains("panicked"), "{args:?} panicked: {stderr}");
-    (out.status.code().unwrap_or(-1), stderr)
+    let (code, _, stderr) = common::run(args);
+    (code, stderr)
 }
 
 #[test]

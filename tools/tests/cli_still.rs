@@ -16,27 +16,15 @@
 
 mod common;
 
-use common::mesopic as bin;
 use mesopic_calibration::scene::{ChartLayout, Noise, Scene};
 use mesopic_calibration::{SimulatedSensor, Spectra};
 use std::path::{Path, PathBuf};
 
 fn dir() -> PathBuf {
-    let d = std::env::temp_dir().join(format!("mesopic-cli-still-{}", std::process::id()));
-    std::fs::create_dir_all(&d).unwrap();
-    d
+    common::scratch_dir("cli-still")
 }
 
-fn run(args: &[&str]) -> (i32, String, String) {
-    let out = bin().args(args).output().unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr).to_string();
-    assert!(!stderr.contains("panicked"), "{args:?} panicked: {stderr}");
-    (
-        out.status.code().unwrap_or(-1),
-        String::from_utf8_lossy(&out.stdout).to_string(),
-        stderr,
-    )
-}
+use common::run;
 
 fn calibration() -> String {
     Path::new(env!("CARGO_MANIFEST_DIR"))

@@ -1,5 +1,9 @@
-//! Shared by the CLI tests: how to start the `mesopic` binary.
+//! Shared by the CLI tests: how to start the `mesopic` binary, run it, and where to put files.
 
+// Each test binary uses its own subset of these helpers.
+#![allow(dead_code)]
+
+use std::path::PathBuf;
 use std::process::Command;
 
 /// The `mesopic` binary under test. When the tests themselves run under an emulator (CI runs
@@ -17,4 +21,21 @@ pub fn mesopic() -> Command {
         }
         _ => Command::new(bin),
     }
+}
+
+/// Runs `mesopic ARGS`: (exit code, stdout, stderr). A panic message is a test failure
+/// whatever the exit code: bad input must be a clear error, never a panic.
+pub fn run(args: &[&str]) -> (i32, String, String) {
+    let out = mesopic().args(args).output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr).to_string();
+    assert!(!stderr.contains("panicked"), "{args:?} panicked: {stderr}");
+    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+    (out.status.code().unwrap_or(-1), stdout, stderr)
+}
+
+/// A scratch folder of this test process, `mesopic-<name>-<pid>` under the temp dir.
+pub fn scratch_dir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("mesopic-{name}-{}", std::process::id()));
+    std::fs::create_dir_all(&d).unwrap();
+    d
 }
