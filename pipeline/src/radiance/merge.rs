@@ -2,12 +2,17 @@
 //! one radiance map, per pixel and channel
 //!
 //! ```text
-//! E = sum_k w(z_k) * lin(z_k) / (t_k * g_k)  /  sum_k w(z_k)
+//! E = sum_k w(z_k) * lin(z_k)  /  sum_k w(z_k) * t_k * g_k
 //! ```
 //!
 //! with `z_k` the DN (black subtracted) in exposure `k`, `t_k` its exposure time, `g_k` its
 //! analogue gain, `lin` the channel's [`Response`] and `w` the triangle [`hat_weight`] (0 at black
-//! and at saturation). So a sample well exposed in only one frame gets exactly that frame's value.
+//! and at saturation). That is the hat-weighted average of the per-frame estimates
+//! `lin(z_k) / (t_k g_k)` with weights `w(z_k) t_k g_k`: under shot noise an estimate's variance
+//! falls as its exposure grows, so longer exposures count more. With the hat weight alone (as
+//! first written), a short exposure's noisy near-black samples, divided by a tiny exposure,
+//! counted as much as the long exposure's clean ones and sprinkled dark areas with coloured
+//! speckle. A sample well exposed in only one frame still gets exactly that frame's value.
 //!
 //! When every weight of a channel is 0 (no exposure measured it):
 //! - some exposure saturated it: the value is the tightest lower bound the data gives,
@@ -71,8 +76,8 @@ pub struct HdrMerger {
 #[derive(Clone, Copy)]
 struct FrameIn<'a> {
     planes: &'a Rgbp<u16>,
-    /// `1 / (exposure_s * analogue_gain)`.
-    inv: f32,
+    /// `exposure_s * analogue_gain`: the weight factor of this frame's samples.
+    te: f32,
     /// Per channel, `lin(max_dn) * inv`: the lower bound a saturated sample gives.
     sat: [f32; 4],
 }
@@ -264,7 +269,8 @@ fn prepare<'a>(
         }
         let sat = Channel::ALL.map(|c| response.lin(c, response.max_dn) * inv);
         // Cannot fail: a window holds at most MAX_EXPOSURES frames.
-        let _ = frames.push(FrameIn { planes, inv, sat });
+        let te = (meta.exposure_s * meta.analogue_gain) as f32;
+        let _ = frames.push(FrameIn { planes, te, sat });
     }
     Ok(Inputs {
         frames,
@@ -426,14 +432,14 @@ impl Kernel {
         }
         let [l0, l1, l2, l3] = &*lins;
         let (l0, l1, l2, l3) = (&l0[..n], &l1[..n], &l2[..n], &l3[..n]);
-        let inv = |k: usize| fr[k].inv;
+        let te = |k: usize| fr[k].te;
         let sat = |k: usize| fr[k].sat[c];
         match fr.len() {
-            1 => self.fused::<1, LUT>([row(0)], [l0], [inv(0)], [sat(0)], out, flags),
+            1 => self.fused::<1, LUT>([row(0)], [l0], [te(0)], [sat(0)], out, flags),
             2 => self.fused::<2, LUT>(
                 [row(0), row(1)],
                 [l0, l1],
-                [inv(0), inv(1)],
+                [te(0), te(1)],
                 [sat(0), sat(1)],
                 out,
                 flags,
@@ -441,7 +447,7 @@ impl Kernel {
             3 => self.fused::<3, LUT>(
                 [row(0), row(1), row(2)],
                 [l0, l1, l2],
-                [inv(0), inv(1), inv(2)],
+                [te(0), te(1), te(2)],
                 [sat(0), sat(1), sat(2)],
                 out,
                 flags,
@@ -449,7 +455,7 @@ impl Kernel {
             4 => self.fused::<4, LUT>(
                 [row(0), row(1), row(2), row(3)],
                 [l0, l1, l2, l3],
-                [inv(0), inv(1), inv(2), inv(3)],
+                [te(0), te(1), te(2), te(3)],
                 [sat(0), sat(1), sat(2), sat(3)],
                 out,
                 flags,
@@ -471,20 +477,20 @@ impl Kernel {
         }
     }
 
-    /// Adds one sample to the sums: `num += lin(z) w(z) inv`, `den += w(z)` (f32; `w` is an
-    /// integer, so `den` is exact and is 0 exactly when no sample was usable), and the largest
-    /// clamped DN seen (u16). Branch-free. `l` is `lin(z)` for a LUT channel; a linear
-    /// channel uses `z` itself.
+    /// Adds one sample to the sums: `num += lin(z) w(z)`, `den += w(z) te` (f32; `den` is 0
+    /// exactly when no sample was usable: every `w` was 0), and the largest clamped DN seen
+    /// (u16). Branch-free. `l` is `lin(z)` for a LUT channel; a linear channel uses `z` itself.
+    /// `te` is the frame's exposure x gain.
     #[inline(always)]
-    fn add<const LUT: bool>(self, zi: u16, l: f32, inv: f32, acc: Acc) -> Acc {
+    fn add<const LUT: bool>(self, zi: u16, l: f32, te: f32, acc: Acc) -> Acc {
         let zc = zi.min(self.max_dn);
         let z = f32::from(zc);
         let a = f32::from(self.max_dn) - z;
         let w = if z < a { z } else { a };
         let lin = if LUT { l } else { z };
         Acc {
-            num: acc.num + lin * w * inv,
-            den: acc.den + w,
+            num: acc.num + lin * w,
+            den: acc.den + w * te,
             zmax: acc.zmax.max(zc),
         }
     }
@@ -494,8 +500,8 @@ impl Kernel {
     /// which must then have been saturated.
     #[inline(always)]
     fn finish(self, acc: Acc) -> (f32, u8) {
-        // `den` is 0 or at least 1 (a sum of integer weights), and `num` is 0 when `den` is.
-        let den = if acc.den > 1.0 { acc.den } else { 1.0 };
+        // `den` is 0 exactly when every weight was 0, and then `num` is 0 too.
+        let den = if acc.den > 0.0 { acc.den } else { 1.0 };
         let flagged = (acc.den == 0.0) & (acc.zmax > 0);
         (acc.num / den, u8::from(flagged) * self.bit)
     }
@@ -528,7 +534,7 @@ impl Kernel {
         self,
         rows: [&[u16]; N],
         lins: [&[f32]; N],
-        inv: [f32; N],
+        te: [f32; N],
         sat: [f32; N],
         out: &mut [f32],
         flags: &mut [u8],
@@ -541,7 +547,7 @@ impl Kernel {
             let mut acc = Acc::default();
             for k in 0..N {
                 let l = if LUT { lins[k][i] } else { 0.0 };
-                acc = self.add::<LUT>(rows[k][i], l, inv[k], acc);
+                acc = self.add::<LUT>(rows[k][i], l, te[k], acc);
             }
             self.finish(acc)
         };
@@ -577,7 +583,7 @@ impl Kernel {
                 self.gather(lut, zs, lin);
             }
             for i in 0..n {
-                acc[i] = self.add::<LUT>(zs[i], lin[i], f.inv, acc[i]);
+                acc[i] = self.add::<LUT>(zs[i], lin[i], f.te, acc[i]);
             }
         }
         let flags = &mut flags[..n];
@@ -619,8 +625,8 @@ pub fn merge_sample_reference(
     let (mut num, mut den, mut bound) = (0.0f64, 0.0f64, 0.0f64);
     for &(z, te) in samples {
         let w = f64::from(hat_weight(z, response.max_dn));
-        num += w * f64::from(response.lin(c, z)) / te;
-        den += w;
+        num += w * f64::from(response.lin(c, z));
+        den += w * te;
         if z >= response.max_dn {
             bound = bound.max(f64::from(response.lin(c, response.max_dn)) / te);
         }

@@ -587,3 +587,44 @@ fn every_isa_and_window_length_gives_the_reference_bit_for_bit() {
         }
     }
 }
+
+/// Longer exposures count more: a short exposure's noisy near-black sample must not pull the
+/// merge away from the long exposure's clean one. True radiance 1000 DN/s; the 10 ms frame
+/// reads 14 DN (10 + 4 noise, an estimate of 1400), the 1 s frame 1000 DN. Weighting by the
+/// hat alone gives (14 * 1400 + 1000 * 1000) / 1014 = 1005.5 (0.55% off); weighting by hat x
+/// exposure gives (14 * 14 + 1000 * 1000) / (0.14 + 1000) = 1000.06.
+#[test]
+fn longer_exposures_outweigh_noisy_short_ones() {
+    let response = Response::linear(4095).unwrap();
+    let (v, flagged) = merge_sample_reference(&response, Channel::G, &[(14, 0.01), (1000, 1.0)]);
+    assert!(!flagged);
+    assert!((v - 1000.0).abs() / 1000.0 < 5e-4, "merged {v}");
+    // The kernels agree with the reference.
+    let (w, h) = (16, 2);
+    let mut window = ExposureWindow::new(w, h, 2).unwrap();
+    for (seq, (dn, t)) in [(14u16, 0.01), (1000, 1.0)].into_iter().enumerate() {
+        let mut planes: Rgbp<u16> = Rgbp::new(w, h);
+        for p in planes.planes.iter_mut() {
+            p.data_mut().fill(dn);
+        }
+        let meta = FrameMeta {
+            sequence: seq as u64,
+            timestamp_ns: seq as u64,
+            exposure_s: t,
+            analogue_gain: 1.0,
+        };
+        window.push(&planes, meta).unwrap();
+    }
+    for isa in Isa::all_supported() {
+        let mut out: Rgbp<f32> = Rgbp::new(w, h);
+        let mut mask = Plane::new(w, h);
+        HdrMerger::new(1)
+            .unwrap()
+            .with_isa(isa)
+            .unwrap()
+            .merge(&window, &response, &mut out, &mut mask)
+            .unwrap();
+        let got = out.planes[1].data()[0] as f64;
+        assert!((got - v).abs() / v < 1e-5, "{isa}: {got} vs reference {v}");
+    }
+}
