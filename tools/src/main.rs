@@ -5,6 +5,8 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 
 mod io;
+mod setup;
+mod sinks;
 
 mod cmd {
     pub mod adaptation;
@@ -12,6 +14,8 @@ mod cmd {
     pub mod demosaic;
     pub mod inspect;
     pub mod plot;
+    pub mod process;
+    pub mod run;
     pub mod simulate;
     pub mod still;
 }
@@ -41,6 +45,10 @@ enum Command {
     Simulate(cmd::simulate::SimulateArgs),
     /// What a clip holds: frames, size, duration, exposures, drops, channels.
     Inspect(cmd::inspect::InspectArgs),
+    /// Run a clip through the pipeline into PNG frames or a Y4M stream.
+    Process(cmd::process::ProcessArgs),
+    /// The live loop: a source (virtual camera, clip) through the pipeline to a display sink.
+    Run(cmd::run::RunArgs),
 }
 
 fn main() -> ExitCode {
@@ -53,6 +61,8 @@ fn main() -> ExitCode {
         Command::Still(s) => cmd::still::run(s),
         Command::Simulate(a) => cmd::simulate::run(a),
         Command::Inspect(a) => cmd::inspect::run(a),
+        Command::Process(a) => cmd::process::run(a),
+        Command::Run(a) => cmd::run::run(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -12,19 +12,14 @@
 use std::path::{Path, PathBuf};
 
 use clap::Args;
-use mesopic_calibration::{
-    Calibration, PupilModel as CalPupil, Response as CalResponse, TransferFunction,
-};
-use mesopic_pipeline::color::{ColorTransform, Mat4, PhotopicWeights};
-use mesopic_pipeline::model::adaptation::Thresholds;
-use mesopic_pipeline::model::PupilModel;
-use mesopic_pipeline::pipeline::{Pipeline, PipelineSettings, SensorParams, StartState};
-use mesopic_pipeline::radiance::Response;
-use mesopic_pipeline::render::{DisplayParams, Mode, Pupil, RenderSettings, ToneMapKind, Transfer};
+use mesopic_calibration::Calibration;
+use mesopic_pipeline::pipeline::{Pipeline, PipelineSettings, StartState};
+use mesopic_pipeline::render::{Mode, RenderSettings, ToneMapKind};
 use mesopic_pipeline::{FrameMeta, MosaicView, Rgbp};
 
 use super::adaptation::{parse_field, CmdError};
 use crate::io::{four, raw};
+use crate::setup::{display_params, parse_state, pupil, sensor_params};
 
 /// Arguments of `mesopic still`.
 #[derive(Debug, Clone, Args)]
@@ -80,81 +75,6 @@ pub struct StillArgs {
     /// Worker threads (default: all cores).
     #[arg(long, value_name = "N")]
     pub threads: Option<usize>,
-}
-
-/// Parses `--state CONES,RODS` (both finite and > 0).
-fn parse_state(text: &str) -> Result<Thresholds, CmdError> {
-    let bad = |d: &str| {
-        CmdError::Usage(format!(
-            "--state {text:?}: {d}; expected CONES,RODS thresholds in cd/m^2 and scotopic \
-             cd/m^2, e.g. 0.01,0.002"
-        ))
-    };
-    let (c, r) = text.split_once(',').ok_or_else(|| bad("no ','"))?;
-    let num = |s: &str, name: &str| -> Result<f64, CmdError> {
-        let v: f64 = s
-            .trim()
-            .parse()
-            .map_err(|_| bad(&format!("{name} is not a number")))?;
-        if !(v.is_finite() && v > 0.0) {
-            return Err(bad(&format!("{name} must be a finite threshold > 0")));
-        }
-        Ok(v)
-    };
-    Ok(Thresholds {
-        cones: num(c, "CONES")?,
-        rods: num(r, "RODS")?,
-    })
-}
-
-/// The pipeline's sensor numbers from the calibration's `[sensor]`.
-fn sensor_params(cal: &Calibration) -> Result<SensorParams, CmdError> {
-    let s = &cal.sensor;
-    let max_dn = s.white_level - s.black_level;
-    let response = match &s.response {
-        CalResponse::Linear => Response::linear(max_dn),
-        CalResponse::Lut(lut) => Response::from_luts(
-            max_dn,
-            std::array::from_fn(|c| {
-                (0..=max_dn)
-                    .map(|z| lut.eval(c, f64::from(z) + f64::from(s.black_level)) as f32)
-                    .collect()
-            }),
-        ),
-    }
-    .map_err(|e| CmdError::Usage(format!("calibration: sensor.response: {e}")))?;
-    let color = ColorTransform {
-        a: Mat4(s.a.map(|row| row.map(|v| v as f32))),
-        scale: s.scale as f32,
-        photopic: PhotopicWeights::default(),
-        threads: 1,
-    };
-    color
-        .validate()
-        .map_err(|e| CmdError::Usage(format!("calibration: sensor: {e}")))?;
-    Ok(SensorParams { response, color })
-}
-
-fn display_params(cal: &Calibration) -> DisplayParams {
-    let d = &cal.display;
-    DisplayParams {
-        m: d.m,
-        transfer: match d.transfer {
-            TransferFunction::Srgb => Transfer::Srgb,
-            TransferFunction::Gamma(g) => Transfer::Gamma(g),
-            TransferFunction::Linear => Transfer::Linear,
-        },
-        peak_luminance: d.peak_luminance,
-    }
-}
-
-fn pupil(cal: &Calibration) -> Pupil {
-    match cal.viewer.pupil {
-        CalPupil::PokornySmith => Pupil::Model(PupilModel::PokornySmith),
-        CalPupil::MoonSpencer => Pupil::Model(PupilModel::MoonSpencer),
-        CalPupil::DeGrootGebhard => Pupil::Model(PupilModel::DeGrootGebhard),
-        CalPupil::Fixed(d) => Pupil::FixedDiameterMm(d),
-    }
 }
 
 fn png_out(path: &Path) -> Result<(), CmdError> {
@@ -329,23 +249,4 @@ pub fn run(args: &StillArgs) -> Result<(), CmdError> {
         );
     }
     Ok(())
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn state_needs_two_positive_finite_thresholds() {
-        assert_eq!(
-            parse_state("0.01, 0.002").unwrap(),
-            Thresholds {
-                cones: 0.01,
-                rods: 0.002
-            }
-        );
-        for bad in ["nan,1", "1,nan", "0,1", "1,-2", "1", "a,b", "inf,1"] {
-            assert_eq!(parse_state(bad).unwrap_err().exit_code(), 2, "{bad}");
-        }
-    }
 }
