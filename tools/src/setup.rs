@@ -78,11 +78,37 @@ pub fn parse_mode(text: &str) -> Result<Mode, CmdError> {
         .map_err(|e| CmdError::Usage(format!("--mode: {e}")))
 }
 
-/// The calibration of `--calibration`, or the shipped default.
-pub fn load_calibration(path: Option<&Path>) -> Result<Calibration, CmdError> {
-    match path {
-        Some(p) => Calibration::load(p).map_err(|e| CmdError::Usage(e.to_string())),
-        None => Ok(Calibration::default()),
+/// Where frames come from, for the default calibration: the virtual camera's frames are the
+/// simulated sensor's, and only its own calibration (`simulated-rgbp.toml`) turns them into
+/// the right LMSR; the paper's Kodak matrix on them gives a strong colour cast.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FrameOrigin {
+    /// A real camera or an unknown clip: the shipped default calibration.
+    Camera,
+    /// The virtual camera, live or recorded by `mesopic simulate`.
+    SimulatedSensor,
+}
+
+impl FrameOrigin {
+    /// The origin a clip's metadata states (`generator = mesopic simulate`).
+    pub fn of_clip(metadata: &std::collections::BTreeMap<String, String>) -> FrameOrigin {
+        match metadata.get("generator").map(|g| g.trim()) {
+            Some("mesopic simulate") => FrameOrigin::SimulatedSensor,
+            _ => FrameOrigin::Camera,
+        }
+    }
+}
+
+/// The calibration of `--calibration`, or the default for frames of `origin`.
+pub fn load_calibration(path: Option<&Path>, origin: FrameOrigin) -> Result<Calibration, CmdError> {
+    match (path, origin) {
+        (Some(p), _) => Calibration::load(p).map_err(|e| CmdError::Usage(e.to_string())),
+        (None, FrameOrigin::Camera) => Ok(Calibration::default()),
+        (None, FrameOrigin::SimulatedSensor) => {
+            let text = mesopic_calibration::format::SIMULATED_RGBP_TOML;
+            Calibration::from_toml_str(text, "simulated-rgbp.toml (built in)")
+                .map_err(|e| CmdError::Runtime(e.to_string()))
+        }
     }
 }
 

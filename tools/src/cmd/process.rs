@@ -37,7 +37,8 @@ pub struct ProcessArgs {
     /// on stdout.
     #[arg(long, value_name = "DIR/|OUT.y4m")]
     pub out: PathBuf,
-    /// Calibration TOML (default: the shipped Kodak TRUESENSE + Apple display calibration).
+    /// Calibration TOML (default: the simulated sensor's for clips made by `mesopic simulate`,
+    /// else the shipped Kodak TRUESENSE + Apple display pair).
     #[arg(long, value_name = "C.toml")]
     pub calibration: Option<PathBuf>,
     /// full: cones and rods (the model); photopic: cones only; scotopic: rods only.
@@ -125,9 +126,9 @@ pub fn run(args: &ProcessArgs) -> Result<(), CmdError> {
         ));
     }
     let threads = setup::threads(args.threads)?;
-    let calibration = setup::load_calibration(args.calibration.as_deref())?;
-
     let pre = recording::inspect(&args.clip).map_err(clip_error)?;
+    let origin = setup::FrameOrigin::of_clip(&pre.metadata);
+    let calibration = setup::load_calibration(args.calibration.as_deref(), origin)?;
     let fps = nominal_fps(&pre);
     let mut reader = ClipReader::open(&args.clip).map_err(clip_error)?;
     let format = reader.format();

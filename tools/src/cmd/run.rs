@@ -72,7 +72,8 @@ pub struct RunArgs {
     /// sim: noise seed.
     #[arg(long, default_value = "1", value_name = "N")]
     pub seed: String,
-    /// Calibration TOML (default: the shipped calibration).
+    /// Calibration TOML (default: the simulated sensor's for the virtual camera and clips
+    /// made by `mesopic simulate`, else the shipped Kodak TRUESENSE + Apple display pair).
     #[arg(long, value_name = "C.toml")]
     pub calibration: Option<PathBuf>,
     /// full, photopic or scotopic.
@@ -175,8 +176,9 @@ pub fn run(args: &RunArgs) -> Result<(), CmdError> {
     let start = setup::parse_start(&args.start)?;
     let chroma = Chroma::parse(&args.chroma)?;
     let threads = setup::threads(args.threads)?;
-    let calibration = setup::load_calibration(args.calibration.as_deref())?;
 
+    // The virtual camera's frames unless a clip says otherwise (set below).
+    let mut origin = setup::FrameOrigin::SimulatedSensor;
     let (mut src, fps, label): (Box<dyn FrameSource<Error = SourceError>>, f64, String) =
         match &source {
             SourceSpec::Sim(scenario) => {
@@ -207,6 +209,7 @@ pub fn run(args: &RunArgs) -> Result<(), CmdError> {
             }
             SourceSpec::Clip(path) => {
                 let pre = recording::inspect(path).map_err(clip_error)?;
+                origin = setup::FrameOrigin::of_clip(&pre.metadata);
                 let reader = ClipReader::open(path).map_err(clip_error)?;
                 (
                     Box::new(reader),
@@ -215,6 +218,7 @@ pub fn run(args: &RunArgs) -> Result<(), CmdError> {
                 )
             }
         };
+    let calibration = setup::load_calibration(args.calibration.as_deref(), origin)?;
     let format = src.format();
     let mut buf = RawFrameBuf::new(format);
     let spec = EngineSpec {
