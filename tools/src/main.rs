@@ -4,6 +4,7 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
+mod error;
 mod io;
 mod setup;
 mod sinks;
@@ -22,7 +23,14 @@ mod cmd {
 
 /// mesopic: what a viewer would see in the dark.
 #[derive(Debug, Parser)]
-#[command(name = "mesopic", version, about)]
+#[command(
+    name = "mesopic",
+    version,
+    about = "mesopic: renders what a viewer would really see in the dark, from a four-channel \
+             RGBP camera, as their eyes adapt (cones, rods, the Purkinje shift)",
+    after_help = "Start with `mesopic run` (the built-in virtual camera, frames into \
+                  ./mesopic-out/). Exit codes: 0 success, 2 bad input or usage, 1 runtime failure."
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,

@@ -26,7 +26,8 @@ use mesopic_pipeline::render::{DisplayParams, Mode, Pupil, RenderSettings, Trans
 use mesopic_pipeline::FrameMeta;
 use mesopic_platform::{FrameFormat, FrameInfo, RawFrameBuf};
 
-use crate::cmd::adaptation::{parse_field, CmdError};
+use crate::cmd::adaptation::parse_field;
+use crate::error::CmdError;
 
 /// Parses `--state CONES,RODS` (both finite and > 0).
 pub fn parse_state(text: &str) -> Result<Thresholds, CmdError> {

@@ -13,7 +13,7 @@ use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 
-use crate::cmd::adaptation::CmdError;
+use crate::error::CmdError;
 
 /// Where `--display` / `--out` sends frames.
 #[derive(Debug, Clone, PartialEq, Eq)]

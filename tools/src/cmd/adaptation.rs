@@ -9,36 +9,9 @@
 
 use std::io::Write;
 
+use crate::error::CmdError;
 use clap::Args;
 use mesopic_pipeline::model::{AdaptationParams, AdaptationState, Thresholds};
-
-/// A command failure: `Usage` is bad input (exit 2), `Runtime` a failure while running, e.g.
-/// a file that cannot be written (exit 1). `Display` is the one line for stderr.
-#[derive(Debug, Clone, PartialEq)]
-pub enum CmdError {
-    Usage(String),
-    Runtime(String),
-}
-
-impl CmdError {
-    /// The process exit code of cli.md: 2 for bad input, 1 for runtime failures.
-    pub fn exit_code(&self) -> u8 {
-        match self {
-            CmdError::Usage(_) => 2,
-            CmdError::Runtime(_) => 1,
-        }
-    }
-}
-
-impl std::fmt::Display for CmdError {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        match self {
-            CmdError::Usage(m) | CmdError::Runtime(m) => write!(f, "{m}"),
-        }
-    }
-}
-
-impl std::error::Error for CmdError {}
 
 /// Longest table the command writes: 10 million rows (about 600 MB of CSV); more is a typo.
 const MAX_ROWS: f64 = 1e7;

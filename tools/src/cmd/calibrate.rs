@@ -22,7 +22,7 @@ use mesopic_calibration::{
 };
 use mesopic_pipeline::Channel;
 
-use super::adaptation::CmdError;
+use crate::error::CmdError;
 
 /// Arguments of `mesopic calibrate`.
 #[derive(Debug, Clone, Args)]

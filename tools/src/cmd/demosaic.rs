@@ -1,7 +1,7 @@
 //! `mesopic demosaic`: one raw still to four full-resolution planes R, G, B, P (sensor DN with
 //! the black level subtracted), as `.exr` float32 or `.tiff` 16-bit.
 
-use super::adaptation::CmdError;
+use crate::error::CmdError;
 use crate::io::{four, raw};
 use clap::Args;
 use mesopic_pipeline::demosaic::{DemosaicConfig, Demosaicer, Denoise, Method};

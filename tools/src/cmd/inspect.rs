@@ -3,7 +3,7 @@
 //! contract of cli.md plus extra keys). A truncated clip is a warning naming how many frames
 //! were recovered; a file that is not a clip is exit code 2.
 
-use super::adaptation::CmdError;
+use crate::error::CmdError;
 use clap::Args;
 use mesopic_platform::recording::{inspect, ClipReport};
 use serde_json::json;

@@ -35,7 +35,7 @@ use mesopic_pipeline::model::{
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
-use super::adaptation::CmdError;
+use crate::error::CmdError;
 
 /// The Hecht, Haig & Chase 1937 table (copied from shared/data; see the module docs).
 const HECHT_CSV: &str = include_str!("../../../calibration/data/hecht_haig_chase_1937.csv");

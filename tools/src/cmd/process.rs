@@ -14,7 +14,7 @@ use clap::Args;
 use mesopic_platform::recording::{self, ClipError, ClipReader, ClipReport};
 use mesopic_platform::RawFrameBuf;
 
-use super::adaptation::CmdError;
+use crate::error::CmdError;
 use crate::setup::{self, Engine, EngineSpec, Progress};
 use crate::sinks::{self, Chroma, SinkSpec};
 

@@ -21,9 +21,9 @@ use mesopic_platform::{
     BracketEntry, BracketSchedule, ErrorKind, FrameSource, RawFrameBuf, SourceError,
 };
 
-use super::adaptation::CmdError;
 use super::process::{clip_error, nominal_fps, positive};
 use super::simulate::parse_size;
+use crate::error::CmdError;
 use crate::setup::{self, Engine, EngineSpec};
 use crate::sinks::{self, Chroma, SinkSpec};
 

@@ -1,7 +1,7 @@
 //! `mesopic simulate`: films a scenario with the virtual RGBP camera into an MCAP clip (raw
 //! frames plus the scene's ground truth). Bad options are one line on stderr and exit code 2.
 
-use super::adaptation::CmdError;
+use crate::error::CmdError;
 use clap::Args;
 use mesopic_platform::recording::{ClipWriter, RecordingOptions, SceneTruth};
 use mesopic_platform::virtual_camera::scenario::{Illuminant, Scenario};

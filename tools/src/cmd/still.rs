@@ -17,7 +17,8 @@ use mesopic_pipeline::pipeline::{Pipeline, PipelineSettings, StartState};
 use mesopic_pipeline::render::{Mode, RenderSettings, ToneMapKind};
 use mesopic_pipeline::{FrameMeta, MosaicView, Rgbp};
 
-use super::adaptation::{parse_field, CmdError};
+use super::adaptation::parse_field;
+use crate::error::CmdError;
 use crate::io::{four, raw};
 use crate::setup::{display_params, parse_state, pupil, sensor_params};
 

@@ -1,7 +1,7 @@
 //! Four-channel images out: `.exr` float32 with channels R, G, B, A holding the four planes in
 //! the order named (R, G, B, P or L, M, S, R), or `.tiff` 16-bit with four samples per pixel.
 
-use crate::cmd::adaptation::CmdError;
+use crate::error::CmdError;
 use mesopic_pipeline::{Plane, Rgbp};
 use std::path::Path;
 

@@ -1,7 +1,7 @@
 //! Raw stills: a single-channel 16-bit (or 8-bit) PNG, a 16-bit TIFF, or a binary PGM (P5,
 //! maxval up to 65535, big endian), holding the mosaic as read from the sensor.
 
-use crate::cmd::adaptation::CmdError;
+use crate::error::CmdError;
 use std::path::Path;
 
 /// A raw mosaic read from a file.
