@@ -14,23 +14,15 @@ use mesopic_platform::{FrameFormat, FrameInfo, RawFrameBuf};
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
+/// A fresh, empty scratch folder per test.
 fn dir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("mesopic-cli-process-{}-{name}", std::process::id()));
+    let d = common::scratch_dir(&format!("cli-process-{name}"));
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).unwrap();
     d
 }
 
-fn run(args: &[&str]) -> (i32, String, String) {
-    let out = bin().args(args).output().unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr).to_string();
-    assert!(!stderr.contains("panicked"), "{args:?} panicked: {stderr}");
-    (
-        out.status.code().unwrap_or(-1),
-        String::from_utf8_lossy(&out.stdout).to_string(),
-        stderr,
-    )
-}
+use common::run;
 
 fn s(p: &Path) -> &str {
     p.to_str().unwrap()
