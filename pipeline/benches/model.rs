@@ -2,7 +2,8 @@
 //! goal and the current state (two renderings, for kappa), Durand & Dorsey tone mapping with
 //! the bilateral grid, the video rule and the display encoder. Goal: at most 3.5 ms per frame
 //! on both cores. A second group runs the adapted case (kappa = 1, one rendering) and the
-//! other tone mappers for comparison.
+//! other tone mappers for comparison, and a third every instruction set on one thread (the
+//! scalar one is the per-pixel reference).
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 
@@ -10,7 +11,7 @@ use mesopic_pipeline::model::adaptation::Thresholds;
 use mesopic_pipeline::render::{
     DisplayParams, Output, RenderSettings, Renderer, ToneMapKind, View,
 };
-use mesopic_pipeline::{Plane, Rgbp};
+use mesopic_pipeline::{Isa, Plane, Rgbp};
 
 /// The benchmark frame: 1320x736, the sensor mode the project targets.
 const W: usize = 1320;
@@ -126,6 +127,30 @@ fn bench(c: &mut Criterion) {
                     )
                     .unwrap()
                 })
+            })
+        });
+    }
+    g.finish();
+
+    let mut g = c.benchmark_group("model_isa_1320x736_1t");
+    g.throughput(Throughput::Elements((W * H) as u64));
+    // The scalar reference takes about 150 ms a frame: ten samples are enough.
+    g.sample_size(10);
+    for isa in Isa::all_supported() {
+        let mut r =
+            Renderer::new(W, H, DisplayParams::default(), RenderSettings::default()).unwrap();
+        r.set_isa(isa).unwrap();
+        g.bench_function(format!("durand_kappa_{}", isa.name()), |b| {
+            b.iter(|| {
+                r.render(
+                    &lmsr,
+                    &y,
+                    &mask,
+                    &adapting,
+                    Some(1.0 / 30.0),
+                    Output::Rgb8(&mut out),
+                )
+                .unwrap()
             })
         });
     }

@@ -505,7 +505,12 @@ impl GoalHistogram {
             self.saturated += 1;
             return;
         }
-        let pos = (f64::from(v).log10() - self.lo_log10) * self.inv_bin;
+        // The fast f32 log10 (error below 1e-7 decades, 1e-5 of a 0.01-decade bin) instead of
+        // libm's f64 one: this runs twice per pixel per frame, and the exact log was half
+        // of the whole frame's instructions (docs/perf.md, callgrind). Subnormals, which the
+        // fast log does not handle, sit far below every class's working range: bin 0.
+        let lg = crate::render::fastmath::log10(v.max(f32::MIN_POSITIVE));
+        let pos = (f64::from(lg) - self.lo_log10) * self.inv_bin;
         // The float-to-int cast saturates: negative positions land in bin 0.
         let i = (pos as usize).min(self.bins.len() - 1);
         self.bins[i] += 1;

@@ -1,5 +1,6 @@
 //! Algorithm 1 (paper section 6.1) and the video rule (section 6.2, Eq. 25-26) per pixel, in
-//! f32 for the frame passes, with the model crate's f64 functions as the references.
+//! f32, with the model crate's f64 functions as the references. [`Kernel`] is in turn the
+//! per-pixel reference (`Isa::Scalar`) of the vector block kernels in [`super::kernel`].
 //!
 //! For one pixel `[L, M, S, R]` with photopic luminance `Y`, one rendering at thresholds `l`:
 //!
@@ -75,14 +76,14 @@ impl FromStr for Mode {
 /// [`crate::model::Scaling`]).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ScaleF32 {
-    t0: f32,
-    t1: f32,
-    w: f32,
-    inv_t2: f32,
-    t2: f32,
-    alpha1: f32,
-    c: f32,
-    c_pow: f32,
+    pub(crate) t0: f32,
+    pub(crate) t1: f32,
+    pub(crate) w: f32,
+    pub(crate) inv_t2: f32,
+    pub(crate) t2: f32,
+    pub(crate) alpha1: f32,
+    pub(crate) c: f32,
+    pub(crate) c_pow: f32,
 }
 
 impl ScaleF32 {
@@ -143,19 +144,19 @@ impl ScaleF32 {
 /// the default exponent -0.5 taken directly. Reference: [`crate::model::Purkinje::shift`].
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PurkinjeF32 {
-    area: f32,
-    gain: f32,
-    exponent: f32,
-    sqrt_path: bool,
-    kappa: [f32; 3],
-    inv_m: [f32; 3],
-    xk1: f32,
-    y: f32,
-    z: f32,
-    rho: [f32; 4],
-    alpha: f32,
-    k1: f32,
-    half_saturation: Option<f32>,
+    pub(crate) area: f32,
+    pub(crate) gain: f32,
+    pub(crate) exponent: f32,
+    pub(crate) sqrt_path: bool,
+    pub(crate) kappa: [f32; 3],
+    pub(crate) inv_m: [f32; 3],
+    pub(crate) xk1: f32,
+    pub(crate) y: f32,
+    pub(crate) z: f32,
+    pub(crate) rho: [f32; 4],
+    pub(crate) alpha: f32,
+    pub(crate) k1: f32,
+    pub(crate) half_saturation: Option<f32>,
 }
 
 impl PurkinjeF32 {

@@ -270,6 +270,12 @@ impl DisplayModel {
         self.white
     }
 
+    /// The luminance weights of display-white RGB in f32 (for the gamut mapping): `Y =
+    /// w . rgb`, `w . (1, 1, 1) = 1`.
+    pub fn luminance_row(&self) -> [f32; 3] {
+        self.y_rgb.map(|v| v as f32)
+    }
+
     /// Luminance of a display-white RGB vector (see the module docs).
     pub fn rgb_luminance(&self, c: [f64; 3]) -> f64 {
         self.y_rgb[0] * c[0] + self.y_rgb[1] * c[1] + self.y_rgb[2] * c[2]

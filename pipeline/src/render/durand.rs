@@ -18,6 +18,16 @@
 //! trilinear interpolation of value sum over count at its position. Its error against the
 //! brute-force bilateral ([`bilateral_reference`]) is measured in this module's tests.
 //!
+//! Reduced resolution, twice: the grid has one cell per spatial sigma (26 px at 1320x736) and
+//! per 0.4 decade, and it is splatted from a quarter of the pixels (the renderer hands
+//! [`ToneMap::analyse`] only the samples it asks for with [`ToneMap::sample_step`]). Both
+//! errors are measured in `grid_bilateral_is_close_to_the_brute_force_one`.
+//!
+//! Slicing per row ([`ToneMap::gains_row`]): the grid is first interpolated to the row (one
+//! x-z slice, linear in y), then each pixel interpolates the four (sum, count) pairs around
+//! it in x and z, with AVX2 gathers where the CPU has them. [`Durand::base_row`] (trilinear
+//! in the grid itself) is the per-pixel reference, and what `Isa::Scalar` runs.
+//!
 //! "Image size" is the larger side (1320 x 736: sigma 26.4 px). `min_base` and `max_base` are
 //! the 0.5% and 99.5% points of the base values of the grid's cells weighted by the samples
 //! each cell holds (a robust stand-in for Durand & Dorsey's plain minimum and maximum, which
@@ -30,7 +40,9 @@ use crate::error::PipelineError;
 use crate::radiance::bands;
 
 use super::fastmath;
+use super::simd::multiversion;
 use super::tonemap::{check_tau, Anchor, ToneInput, ToneMap, DEFAULT_TAU_S};
+use crate::isa::Isa;
 
 /// Cells of padding around the grid on every axis: the 5-tap blur reaches two cells.
 const PAD: usize = 2;
@@ -261,6 +273,26 @@ impl Durand {
         }
     }
 
+    /// Length of the per-band scratch of [`ToneMap::gains_row`]: one row slice of the grid.
+    fn slice_len(&self) -> usize {
+        self.gx * (MAX_RANGE_CELLS + 2 * PAD) * 2
+    }
+
+    /// The grid interpolated to row `y` (linear in y between its two grid rows): an x-z slice
+    /// of `gx * gz` (value sum, count) pairs, so that each pixel then needs only the four
+    /// pairs around it.
+    fn slice_row(&self, y: usize, out: &mut [f32]) {
+        let fy = y as f32 * self.inv_sigma_s;
+        let y0 = fy.floor() as usize + PAD;
+        let wy = fy - fy.floor();
+        let n = self.gx * self.gz * 2;
+        let g = &self.blur_a;
+        let (a, b) = (&g[y0 * n..(y0 + 1) * n], &g[(y0 + 1) * n..(y0 + 2) * n]);
+        for ((o, &a), &b) in out[..n].iter_mut().zip(a).zip(b) {
+            *o = (1.0 - wy) * a + wy * b;
+        }
+    }
+
     /// Sums the per-thread grids into `raw` and blurs it into `blur_a`.
     fn reduce_and_blur(&mut self) {
         let n = self.gx * self.gy * self.gz * 2;
@@ -284,29 +316,219 @@ impl Durand {
 /// a line of `len` elements along the axis, and each element is `inner` consecutive (value,
 /// count) pairs (1 for the z axis, a whole z column for x, a whole x-z plane for y). Taps
 /// outside the grid count as 0 (the padding cells are empty anyway).
+///
+/// Written as five shifted multiply-adds over each whole block (the shift of tap `t` is
+/// `(t - 2) * inner` pairs), so every loop is a plain contiguous one that vectorises.
 fn blur_axis(src: &[f32], dst: &mut [f32], outer: usize, len: usize, inner: usize) {
     // The binomial approximation of a Gaussian of sigma 1 cell (Chen et al. 2007).
     const K: [f32; 5] = [1.0 / 16.0, 4.0 / 16.0, 6.0 / 16.0, 4.0 / 16.0, 1.0 / 16.0];
     let run = inner * 2;
     let line = len * run;
-    for o in 0..outer {
-        let s = &src[o * line..(o + 1) * line];
-        let d = &mut dst[o * line..(o + 1) * line];
-        for k in 0..len {
-            let out = &mut d[k * run..(k + 1) * run];
-            out.fill(0.0);
-            for (t, &kw) in K.iter().enumerate() {
-                let kk = k as isize + t as isize - 2;
-                if kk < 0 || kk >= len as isize {
-                    continue;
+    for (s, d) in src
+        .chunks_exact(line)
+        .zip(dst.chunks_exact_mut(line))
+        .take(outer)
+    {
+        // The centre tap first (it covers the whole block), then the four shifted ones.
+        for (o, &v) in d.iter_mut().zip(s) {
+            *o = K[2] * v;
+        }
+        for (t, &kw) in K.iter().enumerate() {
+            if t == 2 {
+                continue;
+            }
+            let shift = (t.abs_diff(2)) * run;
+            if shift >= line {
+                continue;
+            }
+            if t > 2 {
+                // d[j] += kw * s[j + shift]
+                for (o, &v) in d[..line - shift].iter_mut().zip(&s[shift..]) {
+                    *o += kw * v;
                 }
-                let inp = &s[kk as usize * run..(kk as usize + 1) * run];
-                for (a, &b) in out.iter_mut().zip(inp) {
-                    *a += kw * b;
+            } else {
+                // d[j] += kw * s[j - shift]
+                for (o, &v) in d[shift..].iter_mut().zip(&s[..line - shift]) {
+                    *o += kw * v;
                 }
             }
         }
     }
+}
+
+/// Per-frame constants of [`slice_gains`].
+struct SliceK {
+    /// Floats per x column of the slice (`2 gz`).
+    gz2: usize,
+    lo: f32,
+    inv_r: f32,
+    zmax: f32,
+}
+
+/// Checks the one bound every index of [`slice_base`] relies on: `(x0 + 2) * 2 gz <=
+/// slice.len()` for every column's `x0` (true by construction in `Durand::new`; checked once
+/// per row so that the lane loops carry no bounds checks).
+fn slice_fits(k: &SliceK, slice: &[f32], col_lo: &[u32]) -> bool {
+    let max_x0 = col_lo.iter().copied().max().unwrap_or(0) as usize;
+    (max_x0 + 2) * k.gz2 <= slice.len() && k.zmax < (k.gz2 / 2) as f32 - 1.0
+}
+
+/// The base of one pixel from the row slice: the bilinear (x, z) interpolation of the
+/// slice's (value sum, count) pairs, sum / count (the pixel's own value where the count is
+/// below [`MIN_WEIGHT`]). The same numbers as [`Durand::base_row`] up to f32 rounding (y is
+/// interpolated first here). Non-finite `v` gives a garbage base (the gain masks it).
+#[inline(always)]
+fn slice_pixel(k: &SliceK, slice: &[f32], x0: u32, wx: f32, v: f32) -> f32 {
+    let vv = if v.is_finite() { v } else { k.lo };
+    let fz = (vv - k.lo) * k.inv_r + PAD as f32;
+    let fz = if fz > 0.0 { fz } else { 0.0 };
+    let fz = if fz < k.zmax { fz } else { k.zmax };
+    let z0 = fz as u32;
+    let wz = fz - z0 as f32;
+    let i = (x0 as usize)
+        .wrapping_mul(k.gz2)
+        .wrapping_add(2 * z0 as usize);
+    let j = i.wrapping_add(k.gz2);
+    // In bounds by `slice_fits` (x0 + 1 < gx and z0 + 1 < gz).
+    let (a0, b0, a1, b1) = (slice[i], slice[i + 1], slice[i + 2], slice[i + 3]);
+    let (c0, d0, c1, d1) = (slice[j], slice[j + 1], slice[j + 2], slice[j + 3]);
+    let num = (1.0 - wx) * ((1.0 - wz) * a0 + wz * a1) + wx * ((1.0 - wz) * c0 + wz * c1);
+    let den = (1.0 - wx) * ((1.0 - wz) * b0 + wz * b1) + wx * ((1.0 - wz) * d0 + wz * d1);
+    if den > MIN_WEIGHT {
+        num / den
+    } else {
+        v
+    }
+}
+
+/// [`slice_pixel`] on a row (any instruction set).
+fn slice_base_generic(
+    k: &SliceK,
+    slice: &[f32],
+    col_lo: &[u32],
+    col_w: &[f32],
+    log: &[f32],
+    out: &mut [f32],
+) {
+    for (((o, &v), &x0), &wx) in out.iter_mut().zip(log).zip(col_lo).zip(col_w) {
+        *o = slice_pixel(k, slice, x0, wx, v);
+    }
+}
+
+/// [`slice_pixel`] on a row with AVX2 gathers: eight pixels' eight (sum, count) values in
+/// eight gather instructions (the loads are what a pixel costs here; auto-vectorisation
+/// would insert them one lane at a time).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn slice_base_avx2(
+    k: &SliceK,
+    slice: &[f32],
+    col_lo: &[u32],
+    col_w: &[f32],
+    log: &[f32],
+    out: &mut [f32],
+) {
+    use std::arch::x86_64::*;
+    let w = log.len().min(out.len()).min(col_lo.len()).min(col_w.len());
+    let mut x = 0;
+    // SAFETY (whole block): every load and store is at x..x + 8 <= w of slices at least w
+    // long; every gathered index is < slice.len() by `slice_fits` (checked by the caller):
+    // x0 <= max_x0, z0 <= gz - 2 because fz <= zmax < gz - 1.
+    unsafe {
+        let lo = _mm256_set1_ps(k.lo);
+        let inv_r = _mm256_set1_ps(k.inv_r);
+        let pad = _mm256_set1_ps(PAD as f32);
+        let zero = _mm256_setzero_ps();
+        let one = _mm256_set1_ps(1.0);
+        let zmax = _mm256_set1_ps(k.zmax);
+        let minw = _mm256_set1_ps(MIN_WEIGHT);
+        let abs_mask = _mm256_castsi256_ps(_mm256_set1_epi32(0x7fff_ffff));
+        let inf = _mm256_set1_ps(f32::INFINITY);
+        let gz2 = _mm256_set1_epi32(k.gz2 as i32);
+        let p = slice.as_ptr();
+        while x + 8 <= w {
+            let v = _mm256_loadu_ps(log.as_ptr().add(x));
+            let finite = _mm256_cmp_ps::<_CMP_LT_OQ>(_mm256_and_ps(v, abs_mask), inf);
+            let vv = _mm256_blendv_ps(lo, v, finite);
+            let fz = _mm256_add_ps(_mm256_mul_ps(_mm256_sub_ps(vv, lo), inv_r), pad);
+            let fz = _mm256_min_ps(_mm256_max_ps(fz, zero), zmax);
+            let z0 = _mm256_cvttps_epi32(fz);
+            let wz = _mm256_sub_ps(fz, _mm256_cvtepi32_ps(z0));
+            let x0 = _mm256_loadu_si256(col_lo.as_ptr().add(x) as *const __m256i);
+            let wx = _mm256_loadu_ps(col_w.as_ptr().add(x));
+            let i = _mm256_add_epi32(_mm256_mullo_epi32(x0, gz2), _mm256_add_epi32(z0, z0));
+            let j = _mm256_add_epi32(i, gz2);
+            let a0 = _mm256_i32gather_ps::<4>(p, i);
+            let b0 = _mm256_i32gather_ps::<4>(p.add(1), i);
+            let a1 = _mm256_i32gather_ps::<4>(p.add(2), i);
+            let b1 = _mm256_i32gather_ps::<4>(p.add(3), i);
+            let c0 = _mm256_i32gather_ps::<4>(p, j);
+            let d0 = _mm256_i32gather_ps::<4>(p.add(1), j);
+            let c1 = _mm256_i32gather_ps::<4>(p.add(2), j);
+            let d1 = _mm256_i32gather_ps::<4>(p.add(3), j);
+            let uz = _mm256_sub_ps(one, wz);
+            let ux = _mm256_sub_ps(one, wx);
+            let lerp =
+                |a: __m256, b: __m256| _mm256_add_ps(_mm256_mul_ps(uz, a), _mm256_mul_ps(wz, b));
+            let num = _mm256_add_ps(
+                _mm256_mul_ps(ux, lerp(a0, a1)),
+                _mm256_mul_ps(wx, lerp(c0, c1)),
+            );
+            let den = _mm256_add_ps(
+                _mm256_mul_ps(ux, lerp(b0, b1)),
+                _mm256_mul_ps(wx, lerp(d0, d1)),
+            );
+            let ok = _mm256_cmp_ps::<_CMP_GT_OQ>(den, minw);
+            let safe = _mm256_blendv_ps(one, den, ok);
+            let base = _mm256_blendv_ps(v, _mm256_div_ps(num, safe), ok);
+            _mm256_storeu_ps(out.as_mut_ptr().add(x), base);
+            x += 8;
+        }
+    }
+    slice_base_generic(
+        k,
+        slice,
+        &col_lo[x..w],
+        &col_w[x..w],
+        &log[x..w],
+        &mut out[x..w],
+    );
+}
+
+multiversion! {
+    /// [`slice_pixel`] on a row, auto-vectorised where the loads allow (SSE4.1, NEON).
+    fn slice_base_auto(k: &SliceK, slice: &[f32], col_lo: &[u32], col_w: &[f32], log: &[f32], out: &mut [f32]) {
+        slice_base_generic(k, slice, col_lo, col_w, log, out)
+    }
+}
+
+multiversion! {
+    /// `gain = 10^((c - 1) base - c max_base)` (0 where `log` is not finite), in place.
+    fn gains_of_base(cm1: f32, offset: f32, log: &[f32], out: &mut [f32]) {
+        for (o, &v) in out.iter_mut().zip(log) {
+            let g = fastmath::exp10(cm1 * *o - offset);
+            *o = if v.is_finite() { g } else { 0.0 };
+        }
+    }
+}
+
+/// The base of a row from its slice with `isa` (callers check [`slice_fits`] first).
+fn slice_base(
+    isa: Isa,
+    k: &SliceK,
+    slice: &[f32],
+    col_lo: &[u32],
+    col_w: &[f32],
+    log: &[f32],
+    out: &mut [f32],
+) {
+    #[cfg(target_arch = "x86_64")]
+    if isa == Isa::Avx2 && isa.is_supported() {
+        // SAFETY: the CPU has AVX2 (checked); the bounds are the caller's `slice_fits`.
+        unsafe { slice_base_avx2(k, slice, col_lo, col_w, log, out) };
+        return;
+    }
+    slice_base_auto(isa, k, slice, col_lo, col_w, log, out)
 }
 
 impl ToneMap for Durand {
@@ -327,39 +549,42 @@ impl ToneMap for Durand {
         self.lo = st.log_max - (nz - 1) as f32 * sr;
         self.lo = self.lo.max(st.log_min.min(st.log_max));
         self.gz = nz + 2 * PAD;
-        // Splat: one grid per thread over its rows.
-        let step = self.params.splat_step;
-        let (w, h) = (self.width, self.height);
-        let rows = h.div_ceil(self.threads);
+        // Splat: one grid per thread over its sample rows (the renderer computed the samples
+        // at this operator's `splat_step`).
+        let step = input.step;
+        let h = self.height;
+        let sw = input.sample_width();
+        let sh = h.div_ceil(step);
+        if input.samples.len() < sw * sh {
+            self.empty = true;
+            return;
+        }
+        let rows = sh.div_ceil(self.threads);
         let (gx, gz, lo, inv_r) = (self.gx, self.gz, self.lo, self.inv_sigma_r);
         let zmax = (nz - 1 + PAD) as f32;
         let (col_near, row_near) = (&self.col_near, &self.row_near);
-        let log = input.log_lum;
+        let log = input.samples;
         let mut jobs: heapless::Vec<SplatJob<'_>, { bands::MAX_BANDS }> = heapless::Vec::new();
         for (t, grid) in self.splats.iter_mut().enumerate() {
-            let r0 = (t * rows).min(h);
+            let r0 = (t * rows).min(sh);
             // Cannot fail: one job per thread, threads <= MAX_BANDS.
             let _ = jobs.push(SplatJob {
                 grid,
-                rows: r0..((t + 1) * rows).min(h),
+                rows: r0..((t + 1) * rows).min(sh),
             });
         }
         bands::run(&mut jobs, self.threads, |job| {
-            for y in job.rows.clone() {
-                if y % step != 0 {
-                    continue;
-                }
-                let yi = row_near[y] as usize;
-                let row = &log[y * w..(y + 1) * w];
-                for x in (0..w).step_by(step) {
-                    let v = row[x];
+            for sy in job.rows.clone() {
+                let yi = row_near[sy * step] as usize;
+                let row = &log[sy * sw..(sy + 1) * sw];
+                for (sx, &v) in row.iter().enumerate() {
                     if !v.is_finite() {
                         continue;
                     }
                     let zi = ((v - lo) * inv_r + PAD as f32)
                         .clamp(PAD as f32, zmax)
                         .round() as usize;
-                    let i = ((yi * gx + col_near[x] as usize) * gz + zi) * 2;
+                    let i = ((yi * gx + col_near[sx * step] as usize) * gz + zi) * 2;
                     job.grid[i] += v;
                     job.grid[i + 1] += 1.0;
                 }
@@ -406,17 +631,59 @@ impl ToneMap for Durand {
         self.offset = (c * hi) as f32;
     }
 
-    fn gains_row(&self, y: usize, _lum: &[f32], log_lum: &[f32], out: &mut [f32]) {
-        self.base_row(y, log_lum, out);
-        let cm1 = self.compression - 1.0;
-        for g in out.iter_mut() {
-            let b = *g;
-            *g = if b.is_finite() {
-                fastmath::exp10(cm1 * b - self.offset)
-            } else {
-                0.0
-            };
+    fn sample_step(&self) -> usize {
+        self.params.splat_step
+    }
+
+    fn scratch_len(&self) -> usize {
+        self.slice_len()
+    }
+
+    fn gains_row(
+        &self,
+        isa: Isa,
+        y: usize,
+        _lum: &[f32],
+        log_lum: &[f32],
+        scratch: &mut [f32],
+        out: &mut [f32],
+    ) {
+        let (cm1, offset) = (self.compression - 1.0, self.offset);
+        if isa == Isa::Scalar || scratch.len() < self.slice_len() || self.empty {
+            // The per-pixel reference: trilinear interpolation in the grid itself.
+            self.base_row(y, log_lum, out);
+            for g in out.iter_mut() {
+                let b = *g;
+                *g = if b.is_finite() {
+                    fastmath::exp10(cm1 * b - offset)
+                } else {
+                    0.0
+                };
+            }
+            return;
         }
+        let n = self.gx * self.gz * 2;
+        let slice = &mut scratch[..n];
+        self.slice_row(y, slice);
+        let k = SliceK {
+            gz2: self.gz * 2,
+            lo: self.lo,
+            inv_r: self.inv_sigma_r,
+            zmax: (self.gz - 1) as f32 - 1e-3,
+        };
+        let w = log_lum.len().min(out.len()).min(self.width);
+        let (col_lo, col_w, log, out) = (
+            &self.col_lo[..w],
+            &self.col_w[..w],
+            &log_lum[..w],
+            &mut out[..w],
+        );
+        if !slice_fits(&k, slice, col_lo) {
+            out.fill(0.0);
+            return;
+        }
+        slice_base(isa, &k, slice, col_lo, col_w, log, out);
+        gains_of_base(isa, cm1, offset, log, out);
     }
 
     fn reset(&mut self) {
@@ -502,28 +769,30 @@ mod tests {
             .collect()
     }
 
-    fn input<'a>(
-        w: usize,
-        h: usize,
-        lum: &'a [f32],
-        log: &'a [f32],
-        dt: Option<f64>,
-    ) -> ToneInput<'a> {
+    /// Analyses the full-resolution log plane `log` the way the renderer does: subsampled at
+    /// the operator's step, statistics over the samples.
+    fn analyse(d: &mut Durand, w: usize, h: usize, log: &[f32], dt: Option<f64>) {
+        let step = d.sample_step();
+        let mut samples = Vec::new();
         let mut stats = ToneStats::default();
-        for &v in log {
-            if v.is_finite() {
-                stats.add(v);
+        for y in (0..h).step_by(step) {
+            for x in (0..w).step_by(step) {
+                let v = log[y * w + x];
+                samples.push(v);
+                if v.is_finite() {
+                    stats.add(v);
+                }
             }
         }
-        ToneInput {
+        d.analyse(&ToneInput {
             width: w,
             height: h,
-            lum,
-            log_lum: log,
+            samples: &samples,
+            step,
             stats,
             dt_s: dt,
             threads: 1,
-        }
+        });
     }
 
     fn base_errors(d: &Durand, log: &[f32], w: usize, h: usize) -> (f64, f64) {
@@ -549,14 +818,13 @@ mod tests {
         // 320 x 240, sigma 2% of 320 = 6.4 px.
         let (w, h) = (320, 240);
         let log = scene(w, h);
-        let lum: Vec<f32> = log.iter().map(|v| 10f32.powf(*v)).collect();
         for step in [1, 2] {
             let params = DurandParams {
                 splat_step: step,
                 ..DurandParams::default()
             };
             let mut d = Durand::new(w, h, 1, params).unwrap();
-            d.analyse(&input(w, h, &lum, &log, None));
+            analyse(&mut d, w, h, &log, None);
             let (mean, p99) = base_errors(&d, &log, w, h);
             println!("bilateral grid (splat step {step}) vs brute force: mean |error| {mean:.4} log10, p99 {p99:.4}");
             // Measured: mean 0.0034, p99 0.012 (step 1); 0.0052, 0.019 (step 2). The pixels
@@ -568,7 +836,7 @@ mod tests {
         // most of the 2.5-decade step (a plain blur of this sigma would give about half).
         let d = {
             let mut d = Durand::new(w, h, 1, DurandParams::default()).unwrap();
-            d.analyse(&input(w, h, &lum, &log, None));
+            analyse(&mut d, w, h, &log, None);
             d
         };
         let mut row = vec![0.0f32; w];
@@ -587,16 +855,24 @@ mod tests {
         let log = scene(w, h);
         let lum: Vec<f32> = log.iter().map(|v| 10f32.powf(*v)).collect();
         let mut d = Durand::new(w, h, 1, DurandParams::default()).unwrap();
-        d.analyse(&input(w, h, &lum, &log, None));
+        analyse(&mut d, w, h, &log, None);
         let (bmin, bmax) = d.base_range().unwrap();
         // The scene's base spans about 4.5 decades (gradient, wave, window).
         assert!(bmax - bmin > 3.5 && bmax - bmin < 5.5, "{bmin} {bmax}");
         let mut g = vec![0.0f32; w];
+        let mut scratch = vec![0.0f32; d.scratch_len()];
         let mut base = vec![0.0f32; w];
         let (mut out_min, mut out_max) = (f32::INFINITY, f32::NEG_INFINITY);
         for y in 0..h {
             let lr = &log[y * w..(y + 1) * w];
-            d.gains_row(y, &lum[y * w..(y + 1) * w], lr, &mut g);
+            d.gains_row(
+                Isa::detect(),
+                y,
+                &lum[y * w..(y + 1) * w],
+                lr,
+                &mut scratch,
+                &mut g,
+            );
             d.base_row(y, lr, &mut base);
             for x in 0..w {
                 if !lr[x].is_finite() {
@@ -639,8 +915,7 @@ mod tests {
                         v + ((s >> 8) as f32 / 16_777_216.0 - 0.5) * 0.2
                     })
                     .collect();
-                let lum: Vec<f32> = log.iter().map(|v| 10f32.powf(*v)).collect();
-                d.analyse(&input(w, h, &lum, &log, (f > 0).then_some(1.0 / 30.0)));
+                analyse(&mut d, w, h, &log, (f > 0).then_some(1.0 / 30.0));
                 let (lo, hi) = d.base_range().unwrap();
                 if f >= 30 {
                     offsets.push((lo, hi));

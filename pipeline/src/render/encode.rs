@@ -22,12 +22,12 @@ use super::display::Transfer;
 /// Fractional bits of the table index (see the module docs for why 14).
 pub const LUT_BITS: u32 = 14;
 /// Number of table entries: every multiple of `2^-LUT_BITS` in [0, 1].
-const LUT_LEN: usize = (1 << LUT_BITS) + 1;
+pub const LUT_LEN: usize = (1 << LUT_BITS) + 1;
 
 /// Linear [0, 1] -> 8-bit code through a transfer function.
 #[derive(Debug, Clone)]
 pub struct Encoder {
-    lut: Vec<u8>,
+    lut: Box<[u8; LUT_LEN]>,
     transfer: Transfer,
 }
 
@@ -35,18 +35,22 @@ impl Encoder {
     /// Builds the table for `transfer` (made once; [`Encoder::encode`] allocates nothing).
     pub fn new(transfer: Transfer) -> Encoder {
         let n = (LUT_LEN - 1) as f64;
-        let lut = (0..LUT_LEN)
-            .map(|i| {
-                let u = i as f64 / n;
-                (transfer.encode(u * u) * 255.0).round() as u8
-            })
-            .collect();
+        let mut lut = Box::new([0u8; LUT_LEN]);
+        for (i, v) in lut.iter_mut().enumerate() {
+            let u = i as f64 / n;
+            *v = (transfer.encode(u * u) * 255.0).round() as u8;
+        }
         Encoder { lut, transfer }
     }
 
     /// The transfer function of the table.
     pub fn transfer(&self) -> Transfer {
         self.transfer
+    }
+
+    /// The table: entry `i` is the code of the linear value `(i / 2^LUT_BITS)^2`.
+    pub fn table(&self) -> &[u8; LUT_LEN] {
+        &self.lut
     }
 
     /// The table index of a linear value: `round(sqrt(clamp(v, 0, 1)) * 2^LUT_BITS)` as

@@ -19,12 +19,12 @@ const LOG2_10: f32 = std::f32::consts::LOG2_10;
 pub fn log2(x: f32) -> f32 {
     let bits = x.to_bits();
     // Exponent and mantissa: x = m * 2^e with m in [1, 2).
-    let e = ((bits >> 23) & 0xff) as i32 - 127;
+    let e = (((bits >> 23) & 0xff) as i32).wrapping_sub(127);
     let m = f32::from_bits((bits & 0x007f_ffff) | 0x3f80_0000);
     // Fold m into [0.75, 1.5) so the series variable stays below 0.2 in magnitude.
     let big = m > 1.5;
     let m = if big { 0.5 * m } else { m };
-    let e = if big { e + 1 } else { e };
+    let e = if big { e.wrapping_add(1) } else { e };
     // ln m = 2 atanh(t), t = (m - 1) / (m + 1) in [-1/7, 1/5): series to t^7, error below
     // 2 (1/5)^9 / 9 / (1 - 1/25) = 1.2e-7 (natural log), i.e. under 2e-7 in log2.
     let t = (m - 1.0) / (m + 1.0);
@@ -41,22 +41,26 @@ pub fn log10(x: f32) -> f32 {
 
 /// `2^x`, relative error below 2e-6 for `x` in [-126, 127]; inputs outside are clamped to that
 /// range (so very negative inputs give about 1e-38, not 0; callers that need 0 test first).
-/// NaN gives garbage.
+/// NaN counts as -126.
+///
+/// Vector-friendly: the integer part is found by the "magic number" rounding (adding 1.5 x 2^23
+/// puts the rounded integer in the low mantissa bits), so there is no float-to-int conversion
+/// (whose saturating semantics cost a fix-up per lane) and no branch.
 #[inline(always)]
 pub fn exp2(x: f32) -> f32 {
-    // max/min, not clamp: clamp's NaN checks would add a branch to a vectorised loop.
-    #[allow(clippy::manual_clamp)]
-    let x = x.max(-126.0).min(127.0);
-    // floor without a libm call (baseline x86_64 has no round instruction): truncate, then
-    // step down for negative non-integers.
-    let t = x as i32 as f32;
-    let n = if t > x { t - 1.0 } else { t };
+    // Selects, not clamp: clamp's NaN checks would add a branch to a vectorised loop; these
+    // compile to one max and one min per vector (NaN takes the lower bound).
+    let x = if x > -126.0 { x } else { -126.0 };
+    let x = if x < 127.0 { x } else { 127.0 };
+    let big = x + ROUND_MAGIC;
+    let n = big - ROUND_MAGIC;
+    // f in [-0.5, 0.5].
     let f = x - n;
-    // 2^f = e^(f ln 2) for f in [0, 1): Horner series to degree 7, truncation error
-    // (ln 2)^8 / 8! = 1.3e-6 relative at f -> 1.
+    // 2^f = e^(f ln 2), |f ln 2| <= 0.347: Taylor series to degree 6, truncation error
+    // 0.347^7 / 7! = 1.2e-7 relative.
     let y = f * std::f32::consts::LN_2;
     // Coefficients as constants (1/k!): a division by a literal is not folded into a multiply.
-    const C: [f32; 8] = [
+    const C: [f32; 7] = [
         1.0,
         1.0,
         0.5,
@@ -64,12 +68,38 @@ pub fn exp2(x: f32) -> f32 {
         1.0 / 24.0,
         1.0 / 120.0,
         1.0 / 720.0,
-        1.0 / 5040.0,
     ];
-    let p = C[0]
-        + y * (C[1] + y * (C[2] + y * (C[3] + y * (C[4] + y * (C[5] + y * (C[6] + y * C[7]))))));
-    let scale = f32::from_bits(((n as i32 + 127) as u32) << 23);
-    p * scale
+    let p = C[0] + y * (C[1] + y * (C[2] + y * (C[3] + y * (C[4] + y * (C[5] + y * C[6])))));
+    // The integer n sits in the low bits of `big`: n + 127 is the biased exponent (1..=254).
+    let e = (big.to_bits() as i32)
+        .wrapping_sub(ROUND_MAGIC_BITS)
+        .wrapping_add(127);
+    p * f32::from_bits((e as u32) << 23)
+}
+
+/// 1.5 x 2^23: adding it to a float of magnitude below 2^22 rounds it to an integer (ties to
+/// even, the default rounding mode) held in the low mantissa bits.
+pub const ROUND_MAGIC: f32 = 12_582_912.0;
+/// The bit pattern of [`ROUND_MAGIC`] (an integer `n` added gives these bits plus `n`).
+pub const ROUND_MAGIC_BITS: i32 = 0x4B40_0000;
+
+/// `round(x)` to the nearest integer, ties to even, as an integer, for `0 <= x < 2^22` (the
+/// caller guarantees the range; NaN is not allowed). No float-to-int conversion instruction.
+#[inline(always)]
+pub fn round_small(x: f32) -> u32 {
+    ((x + ROUND_MAGIC).to_bits() as i32).wrapping_sub(ROUND_MAGIC_BITS) as u32
+}
+
+/// `1 / sqrt(x)` for positive normal `x`, relative error below 5e-6 (a bit-level first
+/// guess, error up to 3.4e-2, and two Newton steps: 1.8e-3, then 4.7e-6). The Purkinje gain
+/// control (Eq. 27) needs no more: 5e-6 of the rod term is 1e-3 of an 8-bit code.
+#[inline(always)]
+pub fn rsqrt(x: f32) -> f32 {
+    // The classic first guess: halving the exponent by a shift of the bit pattern.
+    let y = f32::from_bits(0x5f37_59df_u32.wrapping_sub(x.to_bits() >> 1));
+    let h = 0.5 * x;
+    let y = y * (1.5 - h * y * y);
+    y * (1.5 - h * y * y)
 }
 
 /// `10^x` (see [`exp2`]; `x` is clamped to about [-37.9, 38.2]).
@@ -138,6 +168,23 @@ mod tests {
         for (x, p) in [(2.0f32, 1.2f32), (0.37, -0.5), (1e-4, 0.25), (9.4, 1.2)] {
             let rel = (f64::from(powf(x, p)) / f64::from(x).powf(f64::from(p)) - 1.0).abs();
             assert!(rel < 1e-5, "{x}^{p}: {rel}");
+        }
+        // rsqrt and round_small.
+        let mut worst = 0.0f64;
+        for x in points() {
+            let want = 1.0 / f64::from(x).sqrt();
+            worst = worst.max((f64::from(rsqrt(x)) / want - 1.0).abs());
+        }
+        assert!(worst < 5e-6, "rsqrt worst relative error {worst}");
+        for (x, want) in [
+            (0.0f32, 0u32),
+            (0.49, 0),
+            (0.5, 0),
+            (1.5, 2),
+            (2.5, 2),
+            (16383.6, 16384),
+        ] {
+            assert_eq!(round_small(x), want, "{x}");
         }
         // Clamped ends stay finite.
         assert!(exp2(-1000.0) > 0.0 && exp2(-1000.0) < 1e-37);

@@ -8,16 +8,30 @@
 //! - [`tonemap`]: the [`tonemap::ToneMap`] trait, `none` and Reinhard; [`durand`]: Durand &
 //!   Dorsey 2002 with a bilateral grid (the default);
 //! - [`encode`]: linear RGB to 8-bit codes through a fixed-point-indexed table;
-//! - [`fastmath`]: the f32 log/exp approximations the passes use.
+//! - [`kernel`]: the vector block kernels of the two passes (AVX2 / SSE4.1 / NEON, chosen by
+//!   [`Isa`] at run time; `Isa::Scalar` runs the per-pixel references) and the gamut mapping;
+//! - [`fastmath`]: the f32 log/exp/rsqrt approximations the passes use.
 //!
-//! [`Renderer`] owns every buffer (made in [`Renderer::new`]) and renders a frame in two row-band
-//! passes around the tone mapper's analysis:
+//! [`Renderer`] owns every buffer (made in [`Renderer::new`]) and renders a frame in two
+//! row-band passes around the tone mapper's analysis, with no frame-sized f32 plane between
+//! them:
 //!
-//! 1. per pixel: Algorithm 1 at `l(inf)` (RGB and luminance) and the luminance at `l(t)`, so
-//!    `post = kappa s+` (Eq. 25-26); the tone mapper's statistics on the way;
-//! 2. [`tonemap::ToneMap::analyse`] (Durand: splat, blur, base range, temporal anchors);
-//! 3. per row: the tone mapper's gains, `f_t = gain * hdr * post`, the optional mesopic
-//!    compression, the saturated-pixel mask (white), clamp, encode.
+//! 1. on the tone mapper's samples (every `step`-th pixel of every `step`-th row, the step the
+//!    tone mapper asks for: Durand's `splat_step`, 2 by default, so a quarter of the pixels):
+//!    the luminance at `l(inf)` (Algorithm 1), its log10 into a small sample plane, and the
+//!    statistics;
+//! 2. [`tonemap::ToneMap::analyse`] on the samples (Durand: splat into the bilateral grid,
+//!    blur, base range, temporal anchors);
+//! 3. per row, in band-local row buffers that stay in cache: Algorithm 1 at `l(inf)` (RGB and
+//!    luminance) and the luminance at `l(t)`, so `post = kappa s+` (Eq. 25-26); the tone
+//!    mapper's gains (Durand: the grid sliced at the row); `f_t = gain * hdr * post`, the
+//!    optional mesopic compression, the gamut mapping ([`kernel::gamut_map`]), the
+//!    saturated-pixel mask (white), the encoder.
+//!
+//! Pass 3 recomputes the luminance that pass 1 computed on its samples (bit for bit the same
+//! number, the same code): a quarter of the pixels' luminance costs less than writing and
+//! re-reading five frame-sized planes. The tone mapper's statistics (log-average, range) come
+//! from the samples only; `render/durand.rs` measures what the subsampling changes.
 //!
 //! Nothing is allocated per frame; with `threads = 1` rayon is never called.
 //!
@@ -31,6 +45,8 @@ pub mod display;
 pub mod durand;
 pub mod encode;
 pub mod fastmath;
+pub mod kernel;
+mod simd;
 pub mod tonemap;
 
 use std::str::FromStr;
@@ -42,6 +58,7 @@ use crate::model::pupil::{area_from_diameter, PupilModel};
 use crate::model::purkinje::PurkinjeParams;
 use crate::model::scaling::ScalingParams;
 use crate::planes::{Plane, Rgbp};
+
 use crate::radiance::bands;
 
 pub use brightness::{Kernel, Mode, PixelOut, PurkinjeF32, Rendering, ScaleF32};
@@ -158,6 +175,43 @@ impl MesopicCompression {
     }
 }
 
+impl FromStr for MesopicCompression {
+    type Err = String;
+    /// `off`, `dim` ([`MesopicCompression::DIM_DEFAULT`]) or `dim:PHOTOPIC_CD:EXPONENT`
+    /// (a positive cd/m^2 and an exponent >= 0), the command-line form.
+    fn from_str(s: &str) -> Result<Self, String> {
+        const USAGE: &str = "expected off, dim or dim:PHOTOPIC_CD:EXPONENT (e.g. dim:3:0.25)";
+        let mut parts = s.trim().split(':');
+        match (parts.next(), parts.next(), parts.next(), parts.next()) {
+            (Some("off"), None, None, None) => Ok(MesopicCompression::Off),
+            (Some("dim"), None, None, None) => Ok(MesopicCompression::DIM_DEFAULT),
+            (Some("dim"), Some(p), Some(e), None) => {
+                let p: f64 = p
+                    .trim()
+                    .parse()
+                    .map_err(|_| format!("{s:?}: photopic limit {p:?} is not a number; {USAGE}"))?;
+                let e: f64 = e
+                    .trim()
+                    .parse()
+                    .map_err(|_| format!("{s:?}: exponent {e:?} is not a number; {USAGE}"))?;
+                if !(p.is_finite() && p > 0.0) {
+                    return Err(format!(
+                        "{s:?}: the photopic limit must be a positive cd/m^2; {USAGE}"
+                    ));
+                }
+                if !(e.is_finite() && e >= 0.0) {
+                    return Err(format!("{s:?}: the exponent must be >= 0; {USAGE}"));
+                }
+                Ok(MesopicCompression::Dim {
+                    photopic_cd_m2: p,
+                    exponent: e,
+                })
+            }
+            _ => Err(format!("{s:?}: {USAGE}")),
+        }
+    }
+}
+
 /// Everything that decides how a frame is rendered.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RenderSettings {
@@ -224,19 +278,6 @@ pub enum Output<'a> {
     Linear(&'a mut [f32]),
 }
 
-/// One band of pass 1: its first sample and its rows of every output plane.
-struct PassA<'a> {
-    start: usize,
-    hdr: [&'a mut [f32]; 3],
-    lum: &'a mut [f32],
-    log: &'a mut [f32],
-    post: &'a mut [f32],
-    stats: ToneStats,
-    visible: u64,
-    saturated: u64,
-    kappa_sum: f64,
-}
-
 /// One band of the grey-world reduction.
 struct Mean {
     start: usize,
@@ -244,11 +285,54 @@ struct Mean {
     sum: [f64; 3],
 }
 
-/// One band of pass 3.
-struct PassC<'a> {
-    y0: usize,
+/// A band's own row buffers (made in [`Renderer::new`]): pass 2's outputs for one row, the
+/// tone mapper's row scratch, and pass 1's compact sample row. One row of them stays in L1/L2
+/// between the kernel, the gains and the encoder.
+#[derive(Debug)]
+struct BandBuf {
+    rgb: [Vec<f32>; 3],
+    lum: Vec<f32>,
+    log: Vec<f32>,
+    post: Vec<f32>,
+    gains: Vec<f32>,
+    idx: Vec<u32>,
+    tone: Vec<f32>,
+    samp: [Vec<f32>; 5],
+    samp_mask: Vec<u8>,
+}
+
+impl BandBuf {
+    fn new(width: usize, sample_width: usize, tone_scratch: usize) -> BandBuf {
+        BandBuf {
+            rgb: std::array::from_fn(|_| vec![0.0; width]),
+            lum: vec![0.0; width],
+            log: vec![0.0; width],
+            post: vec![0.0; width],
+            gains: vec![0.0; width],
+            idx: vec![0; 3 * width],
+            tone: vec![0.0; tone_scratch],
+            samp: std::array::from_fn(|_| vec![0.0; sample_width]),
+            samp_mask: vec![0; sample_width],
+        }
+    }
+}
+
+/// One band of pass 1: its rows, its sample rows, its statistics.
+struct Pass1<'a> {
+    rows: std::ops::Range<usize>,
+    first_sample_row: usize,
+    samples: &'a mut [f32],
+    buf: &'a mut BandBuf,
+    stats: ToneStats,
+}
+
+/// One band of pass 2: its rows, its output rows, what it counted.
+struct Pass2<'a> {
+    rows: std::ops::Range<usize>,
     out: OutBand<'a>,
-    gains: &'a mut [f32],
+    buf: &'a mut BandBuf,
+    acc: kernel::RowAcc,
+    saturated: u64,
 }
 
 enum OutBand<'a> {
@@ -265,12 +349,12 @@ pub struct Renderer {
     display: DisplayModel,
     encoder: Encoder,
     tone: Box<dyn ToneMap>,
-    hdr: [Plane<f32>; 3],
-    lum: Plane<f32>,
-    log: Plane<f32>,
-    post: Plane<f32>,
-    /// One row of gains per band.
-    gain_rows: Vec<Vec<f32>>,
+    /// The tone mapper's analysis samples (log10 luminance at `l(inf)` of every `step`-th
+    /// pixel of every `step`-th row): the only frame-sized buffer the passes share.
+    samples: Vec<f32>,
+    step: usize,
+    /// Row buffers, one set per band.
+    bufs: Vec<BandBuf>,
     /// Instruction set of the pixel passes.
     isa: Isa,
 }
@@ -338,6 +422,9 @@ impl Renderer {
             ToneMapKind::None => Box::new(NoTone::new(display.peak_luminance)?),
         };
         let bands_n = height.div_ceil(bands::rows_per_band(height, settings.threads));
+        let step = tone.sample_step().max(1);
+        let sw = width.div_ceil(step);
+        let tone_scratch = tone.scratch_len();
         Ok(Renderer {
             width,
             height,
@@ -345,11 +432,11 @@ impl Renderer {
             display: display_model,
             encoder: Encoder::new(display.transfer),
             tone,
-            hdr: std::array::from_fn(|_| Plane::new(width, height)),
-            lum: Plane::new(width, height),
-            log: Plane::new(width, height),
-            post: Plane::new(width, height),
-            gain_rows: (0..bands_n).map(|_| vec![0.0; width]).collect(),
+            samples: vec![f32::NEG_INFINITY; sw * height.div_ceil(step)],
+            step,
+            bufs: (0..bands_n)
+                .map(|_| BandBuf::new(width, sw, tone_scratch))
+                .collect(),
             isa: Isa::detect(),
         })
     }
@@ -369,14 +456,22 @@ impl Renderer {
         self.tone.reset();
     }
 
-    /// The tone mapper's input luminance of the last frame (`Y(hdr(l(inf)))`).
-    pub fn luminance(&self) -> &Plane<f32> {
-        &self.lum
+    /// The instruction set of the pixel passes.
+    pub fn isa(&self) -> Isa {
+        self.isa
     }
 
-    /// The rendering at `l(inf)` before tone mapping of the last frame (R, G, B planes).
-    pub fn hdr(&self) -> &[Plane<f32>; 3] {
-        &self.hdr
+    /// Chooses the instruction set of the pixel passes (`Isa::Scalar`: the per-pixel
+    /// references). Errors when this CPU cannot run it.
+    pub fn set_isa(&mut self, isa: Isa) -> Result<(), PipelineError> {
+        if !isa.is_supported() {
+            return Err(PipelineError::value(
+                "isa",
+                format!("{} is not supported by this CPU", isa.name()),
+            ));
+        }
+        self.isa = isa;
+        Ok(())
     }
 
     fn kernel(&self, view: &View, gains: [f64; 3]) -> Result<Kernel, PipelineError> {
@@ -491,333 +586,186 @@ impl Renderer {
         }
         let gains = self.white_gains(lmsr, mask);
         let kernel = self.kernel(view, gains)?;
+        let frame = kernel::Frame::new(&kernel);
         let threads = self.settings.threads;
         let rows = bands::rows_per_band(h, threads);
-        let n = rows * w;
-
-        // Pass 1: Algorithm 1 and kappa per pixel.
-        let [h0, h1, h2] = &mut self.hdr;
-        let mut jobs: heapless::Vec<PassA<'_>, { bands::MAX_BANDS }> = heapless::Vec::new();
-        let it = h0
-            .data_mut()
-            .chunks_mut(n)
-            .zip(h1.data_mut().chunks_mut(n))
-            .zip(h2.data_mut().chunks_mut(n))
-            .zip(self.lum.data_mut().chunks_mut(n))
-            .zip(self.log.data_mut().chunks_mut(n))
-            .zip(self.post.data_mut().chunks_mut(n));
-        let mut start = 0;
-        for (((((a, b), c), lum), log), post) in it {
-            let len = a.len();
-            // Cannot fail: rows_per_band makes at most MAX_BANDS bands.
-            let _ = jobs.push(PassA {
-                start,
-                hdr: [a, b, c],
-                lum,
-                log,
-                post,
-                stats: ToneStats::default(),
-                visible: 0,
-                saturated: 0,
-                kappa_sum: 0.0,
-            });
-            start += len;
-        }
         let isa = self.isa;
+        let step = self.step;
+        let sw = w.div_ceil(step);
+        let planes = [
+            lmsr.planes[0].data(),
+            lmsr.planes[1].data(),
+            lmsr.planes[2].data(),
+            lmsr.planes[3].data(),
+            y.data(),
+        ];
+        let mask_data = mask.data();
+
+        // Pass 1: the luminance at l(inf) on the tone mapper's samples, and their statistics.
+        let mut jobs: heapless::Vec<Pass1<'_>, { bands::MAX_BANDS }> = heapless::Vec::new();
+        let mut rest: &mut [f32] = &mut self.samples;
+        for (i, buf) in self.bufs.iter_mut().enumerate() {
+            let (y0, y1) = ((i * rows).min(h), ((i + 1) * rows).min(h));
+            let (s0, s1) = (y0.div_ceil(step), y1.div_ceil(step));
+            let (mine, tail) = std::mem::take(&mut rest).split_at_mut((s1 - s0) * sw);
+            rest = tail;
+            // Cannot fail: one job per band, at most MAX_BANDS bands.
+            let _ = jobs.push(Pass1 {
+                rows: y0..y1,
+                first_sample_row: s0,
+                samples: mine,
+                buf,
+                stats: ToneStats::default(),
+            });
+        }
         bands::run(&mut jobs, threads, |job| {
-            pass_a(isa, &kernel, lmsr, y, mask, job)
+            let n_rows = job.samples.len() / sw.max(1);
+            for k in 0..n_rows {
+                let yy = (job.first_sample_row + k) * step;
+                debug_assert!(job.rows.contains(&yy));
+                let r = yy * w..(yy + 1) * w;
+                let buf = &mut *job.buf;
+                for (dst, src) in buf.samp.iter_mut().zip(planes) {
+                    kernel::gather_every(isa, &src[r.clone()], step, dst);
+                }
+                for (d, &v) in buf
+                    .samp_mask
+                    .iter_mut()
+                    .zip(mask_data[r.clone()].iter().step_by(step))
+                {
+                    *d = v;
+                }
+                let out = &mut job.samples[k * sw..(k + 1) * sw];
+                let [a, b, c, d, e] = &buf.samp;
+                kernel::log_row(
+                    isa,
+                    &kernel,
+                    &frame,
+                    kernel::RowIn {
+                        lmsry: [a, b, c, d, e],
+                        mask: &buf.samp_mask,
+                    },
+                    out,
+                );
+                for &v in out.iter() {
+                    if v > f32::NEG_INFINITY {
+                        job.stats.add(v);
+                    }
+                }
+            }
         });
         let mut stats = ToneStats::default();
+        for j in &jobs {
+            stats.merge(&j.stats);
+        }
+        drop(jobs);
+
+        // The tone mapper's analysis (Durand: splat, blur, base range, temporal anchors).
+        self.tone.analyse(&ToneInput {
+            width: w,
+            height: h,
+            samples: &self.samples,
+            step,
+            stats,
+            dt_s,
+            threads,
+        });
+
+        // Pass 2, per row: Algorithm 1 and kappa, the tone mapper's gains, f_t, the gamut
+        // mapping, the mask, the encoder.
+        let fin = kernel::FinishK {
+            dim: self
+                .settings
+                .mesopic_compression
+                .factor(view.now.cones, self.settings.scaling.rho) as f32,
+            yw: self.display.luminance_row(),
+        };
+        let tone: &dyn ToneMap = &*self.tone;
+        let encoder = &self.encoder;
+        let mut jobs: heapless::Vec<Pass2<'_>, { bands::MAX_BANDS }> = heapless::Vec::new();
+        match out {
+            Output::Rgb8(o) => {
+                for (i, (chunk, buf)) in o.chunks_mut(3 * rows * w).zip(&mut self.bufs).enumerate()
+                {
+                    let y0 = i * rows;
+                    let _ = jobs.push(Pass2 {
+                        rows: y0..(y0 + rows).min(h),
+                        out: OutBand::Rgb8(chunk),
+                        buf,
+                        acc: kernel::RowAcc::default(),
+                        saturated: 0,
+                    });
+                }
+            }
+            Output::Linear(o) => {
+                for (i, (chunk, buf)) in o.chunks_mut(3 * rows * w).zip(&mut self.bufs).enumerate()
+                {
+                    let y0 = i * rows;
+                    let _ = jobs.push(Pass2 {
+                        rows: y0..(y0 + rows).min(h),
+                        out: OutBand::Linear(chunk),
+                        buf,
+                        acc: kernel::RowAcc::default(),
+                        saturated: 0,
+                    });
+                }
+            }
+        }
+        bands::run(&mut jobs, threads, |job| {
+            let y0 = job.rows.start;
+            for yy in job.rows.clone() {
+                let r = yy * w..(yy + 1) * w;
+                let buf = &mut *job.buf;
+                let mrow = &mask_data[r.clone()];
+                let inp = kernel::RowIn {
+                    lmsry: planes.map(|p| &p[r.clone()]),
+                    mask: mrow,
+                };
+                let [r0, r1, r2] = &mut buf.rgb;
+                let acc = kernel::full_row(
+                    isa,
+                    &kernel,
+                    &frame,
+                    inp,
+                    &mut kernel::RowOut {
+                        rgb: [r0, r1, r2],
+                        lum: &mut buf.lum,
+                        log: &mut buf.log,
+                        post: &mut buf.post,
+                    },
+                );
+                job.acc.visible += acc.visible;
+                job.acc.kappa_sum += acc.kappa_sum;
+                tone.gains_row(isa, yy, &buf.lum, &buf.log, &mut buf.tone, &mut buf.gains);
+                let fin_in = kernel::FinishIn {
+                    gains: &buf.gains,
+                    post: &buf.post,
+                    rgb: [&buf.rgb[0], &buf.rgb[1], &buf.rgb[2]],
+                    mask: mrow,
+                };
+                let o = (yy - y0) * 3 * w..(yy - y0 + 1) * 3 * w;
+                job.saturated += match &mut job.out {
+                    OutBand::Rgb8(out) => {
+                        kernel::finish_rgb8(isa, &fin, fin_in, encoder, &mut buf.idx, &mut out[o])
+                    }
+                    OutBand::Linear(out) => kernel::finish_linear(isa, &fin, fin_in, &mut out[o]),
+                };
+            }
+        });
         let mut report = RenderReport {
             white_gains: gains,
             ..RenderReport::default()
         };
         let mut kappa_sum = 0.0;
         for j in &jobs {
-            stats.merge(&j.stats);
-            report.visible_pixels += j.visible;
+            report.visible_pixels += j.acc.visible;
             report.saturated_pixels += j.saturated;
-            kappa_sum += j.kappa_sum;
+            kappa_sum += j.acc.kappa_sum;
         }
-        drop(jobs);
         if report.visible_pixels > 0 {
             report.kappa_mean = kappa_sum / report.visible_pixels as f64;
         }
-
-        // Pass 2: the tone mapper's statistics.
-        self.tone.analyse(&ToneInput {
-            width: w,
-            height: h,
-            lum: self.lum.data(),
-            log_lum: self.log.data(),
-            stats,
-            dt_s,
-            threads,
-        });
-
-        // Pass 3: gains, f_t, mask, encode.
-        let dim = self
-            .settings
-            .mesopic_compression
-            .factor(view.now.cones, self.settings.scaling.rho) as f32;
-        let tone: &dyn ToneMap = &*self.tone;
-        let ctx = Finish {
-            width: w,
-            hdr: [self.hdr[0].data(), self.hdr[1].data(), self.hdr[2].data()],
-            lum: self.lum.data(),
-            log: self.log.data(),
-            post: self.post.data(),
-            mask: mask.data(),
-            tone,
-            dim,
-            encoder: &self.encoder,
-        };
-        let mut jobs: heapless::Vec<PassC<'_>, { bands::MAX_BANDS }> = heapless::Vec::new();
-        match out {
-            Output::Rgb8(o) => {
-                for (i, (chunk, g)) in o
-                    .chunks_mut(3 * n)
-                    .zip(self.gain_rows.iter_mut())
-                    .enumerate()
-                {
-                    let _ = jobs.push(PassC {
-                        y0: i * rows,
-                        out: OutBand::Rgb8(chunk),
-                        gains: g,
-                    });
-                }
-            }
-            Output::Linear(o) => {
-                for (i, (chunk, g)) in o
-                    .chunks_mut(3 * n)
-                    .zip(self.gain_rows.iter_mut())
-                    .enumerate()
-                {
-                    let _ = jobs.push(PassC {
-                        y0: i * rows,
-                        out: OutBand::Linear(chunk),
-                        gains: g,
-                    });
-                }
-            }
-        }
-        bands::run(&mut jobs, threads, |job| ctx.band(job));
         Ok(report)
-    }
-}
-
-/// Pixels per inner chunk of pass 1. Why 64: the chunk's kappa values live on the stack (256
-/// bytes) between the branch-free kernel loop (which vectorises) and the statistics loop.
-const CHUNK: usize = 64;
-
-/// Pass 1 on one band: the kernel on every pixel (compiled for the CPU's widest vectors, see
-/// [`pass_a`]), then the statistics.
-#[inline(always)]
-fn pass_a_body(
-    kernel: &Kernel,
-    lmsr: &Rgbp<f32>,
-    y: &Plane<f32>,
-    mask: &Plane<u8>,
-    job: &mut PassA<'_>,
-) {
-    let len = job.lum.len();
-    let r = job.start..job.start + len;
-    let [pl, pm, ps, pr] = &lmsr.planes;
-    let (pl, pm, ps, pr) = (
-        &pl.data()[r.clone()],
-        &pm.data()[r.clone()],
-        &ps.data()[r.clone()],
-        &pr.data()[r.clone()],
-    );
-    let py = &y.data()[r.clone()];
-    let mk = &mask.data()[r];
-    let [h0, h1, h2] = &mut job.hdr;
-    let mut stats = ToneStats::default();
-    let (mut visible, mut saturated, mut kappa_sum) = (0u64, 0u64, 0.0f64);
-    let mut kappa = [0.0f32; CHUNK];
-    let mut c0 = 0;
-    while c0 < len {
-        let n = CHUNK.min(len - c0);
-        let rng = c0..c0 + n;
-        let (pl, pm, ps, pr, py, mk) = (
-            &pl[rng.clone()],
-            &pm[rng.clone()],
-            &ps[rng.clone()],
-            &pr[rng.clone()],
-            &py[rng.clone()],
-            &mk[rng.clone()],
-        );
-        let (h0, h1, h2) = (
-            &mut h0[rng.clone()],
-            &mut h1[rng.clone()],
-            &mut h2[rng.clone()],
-        );
-        let (lum, log, post) = (
-            &mut job.lum[rng.clone()],
-            &mut job.log[rng.clone()],
-            &mut job.post[rng],
-        );
-        // Loop 1, branch-free: saturated pixels are computed and then zeroed by selects. One
-        // loop per case of the video rule, so neither has a branch inside.
-        macro_rules! store {
-            ($i:ident, $o:expr) => {{
-                let o = $o;
-                let keep = mk[$i] == 0;
-                h0[$i] = if keep { o.hdr[0] } else { 0.0 };
-                h1[$i] = if keep { o.hdr[1] } else { 0.0 };
-                h2[$i] = if keep { o.hdr[2] } else { 0.0 };
-                let l = if keep { o.lum } else { 0.0 };
-                lum[$i] = l;
-                post[$i] = if keep { o.post } else { 0.0 };
-                // Only normal positive luminances take part (fastmath::log10's domain).
-                let valid = (f32::MIN_POSITIVE..f32::INFINITY).contains(&l);
-                log[$i] = if valid {
-                    fastmath::log10(l.max(f32::MIN_POSITIVE))
-                } else {
-                    f32::NEG_INFINITY
-                };
-                kappa[$i] = if valid { o.kappa } else { 0.0 };
-            }};
-        }
-        match &kernel.now {
-            None => {
-                for i in 0..n {
-                    store!(i, kernel.pixel_adapted([pl[i], pm[i], ps[i], pr[i]], py[i]));
-                }
-            }
-            Some(now) => {
-                for i in 0..n {
-                    store!(
-                        i,
-                        kernel.pixel_adapting(now, [pl[i], pm[i], ps[i], pr[i]], py[i])
-                    );
-                }
-            }
-        }
-        // Loop 2: statistics.
-        for i in 0..n {
-            saturated += u64::from(mk[i] != 0);
-            let lg = log[i];
-            if lg > f32::NEG_INFINITY {
-                stats.add(lg);
-                visible += 1;
-                kappa_sum += f64::from(kappa[i]);
-            }
-        }
-        c0 += n;
-    }
-    job.stats = stats;
-    job.visible = visible;
-    job.saturated = saturated;
-    job.kappa_sum = kappa_sum;
-}
-
-/// Pass 1 on one band, compiled for the baseline target.
-fn pass_a_scalar(
-    kernel: &Kernel,
-    lmsr: &Rgbp<f32>,
-    y: &Plane<f32>,
-    mask: &Plane<u8>,
-    job: &mut PassA<'_>,
-) {
-    pass_a_body(kernel, lmsr, y, mask, job)
-}
-
-/// Pass 1 on one band, compiled with AVX2 (8 f32 lanes). Same source, no FMA contraction (Rust
-/// never contracts), so the same arithmetic as the baseline build up to the order LLVM keeps.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn pass_a_avx2(
-    kernel: &Kernel,
-    lmsr: &Rgbp<f32>,
-    y: &Plane<f32>,
-    mask: &Plane<u8>,
-    job: &mut PassA<'_>,
-) {
-    pass_a_body(kernel, lmsr, y, mask, job)
-}
-
-/// Pass 1 on one band with the widest vectors the CPU has.
-fn pass_a(
-    isa: Isa,
-    kernel: &Kernel,
-    lmsr: &Rgbp<f32>,
-    y: &Plane<f32>,
-    mask: &Plane<u8>,
-    job: &mut PassA<'_>,
-) {
-    match isa {
-        #[cfg(target_arch = "x86_64")]
-        // SAFETY: `isa` is Avx2 only when the CPU supports it (checked in `Renderer::new`).
-        Isa::Avx2 => unsafe { pass_a_avx2(kernel, lmsr, y, mask, job) },
-        _ => pass_a_scalar(kernel, lmsr, y, mask, job),
-    }
-}
-
-/// What pass 3 reads.
-struct Finish<'a> {
-    width: usize,
-    hdr: [&'a [f32]; 3],
-    lum: &'a [f32],
-    log: &'a [f32],
-    post: &'a [f32],
-    mask: &'a [u8],
-    tone: &'a dyn ToneMap,
-    dim: f32,
-    encoder: &'a Encoder,
-}
-
-impl Finish<'_> {
-    fn band(&self, job: &mut PassC<'_>) {
-        let w = self.width;
-        let rows = match &job.out {
-            OutBand::Rgb8(o) => o.len(),
-            OutBand::Linear(o) => o.len(),
-        } / (3 * w);
-        for ry in 0..rows {
-            let yy = job.y0 + ry;
-            let r = yy * w..(yy + 1) * w;
-            let g = &mut job.gains[..w];
-            self.tone
-                .gains_row(yy, &self.lum[r.clone()], &self.log[r.clone()], g);
-            let (h0, h1, h2) = (
-                &self.hdr[0][r.clone()],
-                &self.hdr[1][r.clone()],
-                &self.hdr[2][r.clone()],
-            );
-            let post = &self.post[r.clone()];
-            let mask = &self.mask[r];
-            match &mut job.out {
-                OutBand::Rgb8(o) => {
-                    let o = &mut o[ry * 3 * w..(ry + 1) * 3 * w];
-                    for x in 0..w {
-                        let px = &mut o[3 * x..3 * x + 3];
-                        if mask[x] != 0 {
-                            px.fill(255);
-                            continue;
-                        }
-                        let k = g[x] * post[x] * self.dim;
-                        px[0] = self.encoder.encode(h0[x] * k);
-                        px[1] = self.encoder.encode(h1[x] * k);
-                        px[2] = self.encoder.encode(h2[x] * k);
-                    }
-                }
-                OutBand::Linear(o) => {
-                    let o = &mut o[ry * 3 * w..(ry + 1) * 3 * w];
-                    for x in 0..w {
-                        let px = &mut o[3 * x..3 * x + 3];
-                        if mask[x] != 0 {
-                            px.fill(1.0);
-                            continue;
-                        }
-                        let k = g[x] * post[x] * self.dim;
-                        px[0] = h0[x] * k;
-                        px[1] = h1[x] * k;
-                        px[2] = h2[x] * k;
-                    }
-                }
-            }
-        }
     }
 }
 

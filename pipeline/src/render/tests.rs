@@ -3,6 +3,7 @@
 
 use super::*;
 use crate::model::adaptation::{AdaptationParams, AdaptationState, Class, GoalHistogram};
+use crate::model::purkinje::PurkinjeParams;
 
 const D65: [f32; 3] = [1.011937, 0.866617, 0.555807];
 
@@ -355,8 +356,500 @@ fn bad_settings_are_errors() {
             Output::Rgb8(&mut out)
         )
         .is_err());
+    // The command-line form of the mesopic compression.
+    assert_eq!("off".parse(), Ok(MesopicCompression::Off));
+    assert_eq!("dim".parse(), Ok(MesopicCompression::DIM_DEFAULT));
+    assert_eq!(
+        "dim:10:0.5".parse(),
+        Ok(MesopicCompression::Dim {
+            photopic_cd_m2: 10.0,
+            exponent: 0.5
+        })
+    );
+    for bad in [
+        "",
+        "on",
+        "dim:3",
+        "dim:0:0.25",
+        "dim:3:-1",
+        "dim:x:1",
+        "dim:3:0.25:1",
+        "off:1",
+    ] {
+        let e = bad.parse::<MesopicCompression>().unwrap_err();
+        assert!(e.contains("expected off, dim"), "{bad}: {e}");
+    }
     // The mesopic dimming: 1 at and above 3 cd/m^2 adapting, 10^-0.25 per decade below.
     let m = MesopicCompression::DIM_DEFAULT;
     assert_eq!(m.factor(1.0, 1600.0), 1.0);
     assert!((m.factor(0.3 / 40.0, 1600.0) - 10f64.powf(-0.25)).abs() < 1e-12);
+}
+
+/// CPU time of this thread so far, ns (`/proc/thread-self/schedstat`; wall time elsewhere):
+/// on a shared machine the time this thread spent on a CPU, whatever else runs.
+fn thread_cpu_ns(wall: std::time::Instant) -> f64 {
+    std::fs::read_to_string("/proc/thread-self/schedstat")
+        .ok()
+        .and_then(|s| s.split_whitespace().next()?.parse::<f64>().ok())
+        .unwrap_or_else(|| wall.elapsed().as_nanos() as f64)
+}
+
+/// The benchmark's evening scene (`benches/model.rs`): D65 surfaces from 1e-3 to 30 cd/m^2
+/// with a 300x brighter window, colour tints and 5% noise; R = 2.465 Y; saturated above
+/// 5000 cd/m^2.
+fn evening(w: usize, h: usize) -> (Rgbp<f32>, Plane<f32>, Plane<u8>) {
+    let mut lmsr = Rgbp::new(w, h);
+    let mut y = Plane::new(w, h);
+    let mut mask = Plane::new(w, h);
+    let mut s = 1u32;
+    for i in 0..w * h {
+        let (px, py) = ((i % w) as f32 / w as f32, (i / w) as f32 / h as f32);
+        s = s.wrapping_mul(1664525).wrapping_add(1013904223);
+        let noise = 1.0 + 0.05 * ((s >> 8) as f32 / 16_777_216.0 - 0.5);
+        let window = if px > 0.6 && py < 0.4 { 300.0 } else { 1.0 };
+        let lum = 10f32.powf(-3.0 + 2.5 * px + 0.5 * (py * 9.0).sin()) * window * noise;
+        let tint = [
+            1.0 + 0.3 * (px * 20.0).sin(),
+            1.0,
+            1.0 + 0.3 * (py * 15.0).cos(),
+        ];
+        for c in 0..3 {
+            lmsr.planes[c].data_mut()[i] = D65[c] * tint[c] * lum;
+        }
+        lmsr.planes[3].data_mut()[i] = 2.465 * lum;
+        y.data_mut()[i] = 0.689903 * lmsr.planes[0].data()[i] + 0.348322 * lmsr.planes[1].data()[i];
+        if lum > 5000.0 {
+            mask.data_mut()[i] = 8;
+        }
+    }
+    (lmsr, y, mask)
+}
+
+/// The benchmark's view: a viewer still dark-adapting toward the goal (both renderings).
+fn adapting_view() -> View {
+    View {
+        now: Thresholds {
+            cones: 0.2,
+            rods: 0.03,
+        },
+        goal: Thresholds {
+            cones: 0.02,
+            rods: 0.01,
+        },
+    }
+}
+
+#[test]
+#[ignore = "timing; run with --ignored --nocapture (criterion: cargo bench --bench model)"]
+fn speed_on_a_1320x736_frame_one_thread() {
+    let (w, h) = (1320, 736);
+    let (lmsr, y, mask) = evening(w, h);
+    let view = adapting_view();
+    let mut out = vec![0u8; 3 * w * h];
+    let wall = std::time::Instant::now();
+    // MESOPIC_ISA=avx2 (etc.) measures one instruction set only (for a profiler).
+    let only = std::env::var("MESOPIC_ISA").ok();
+    for isa in Isa::all_supported().filter(|i| only.as_deref().is_none_or(|o| o == i.name())) {
+        let mut r =
+            Renderer::new(w, h, DisplayParams::default(), RenderSettings::default()).unwrap();
+        r.set_isa(isa).unwrap();
+        let reps = if isa == Isa::Scalar { 5 } else { 60 };
+        let mut times = Vec::new();
+        for _ in 0..reps + 1 {
+            let t = thread_cpu_ns(wall);
+            r.render(
+                &lmsr,
+                &y,
+                &mask,
+                &view,
+                Some(1.0 / 30.0),
+                Output::Rgb8(&mut out),
+            )
+            .unwrap();
+            times.push((thread_cpu_ns(wall) - t) * 1e-6);
+        }
+        times.remove(0);
+        times.sort_by(f64::total_cmp);
+        println!(
+            "render (durand, kappa) {isa}: least {:.2} ms, median {:.2} ms per frame (thread CPU time, {reps} frames)",
+            times[0],
+            times[times.len() / 2]
+        );
+    }
+}
+
+#[test]
+#[ignore = "timing; run with --ignored --nocapture (criterion: cargo bench --bench model)"]
+fn speed_on_a_1320x736_frame_all_threads() {
+    // The least wall time of many frames: interference from other processes only adds time,
+    // so the minimum is the figure a quiet machine gives.
+    let (w, h) = (1320, 736);
+    let (lmsr, y, mask) = evening(w, h);
+    let view = adapting_view();
+    let mut out = vec![0u8; 3 * w * h];
+    let threads = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1);
+    for t in [1, threads] {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(t)
+            .build()
+            .unwrap();
+        let settings = RenderSettings {
+            threads: t,
+            ..RenderSettings::default()
+        };
+        let mut r = Renderer::new(w, h, DisplayParams::default(), settings).unwrap();
+        let mut times: Vec<f64> = (0..61)
+            .map(|_| {
+                let t0 = std::time::Instant::now();
+                pool.install(|| {
+                    r.render(
+                        &lmsr,
+                        &y,
+                        &mask,
+                        &view,
+                        Some(1.0 / 30.0),
+                        Output::Rgb8(&mut out),
+                    )
+                })
+                .unwrap();
+                t0.elapsed().as_secs_f64() * 1e3
+            })
+            .collect();
+        times.remove(0);
+        times.sort_by(f64::total_cmp);
+        println!(
+            "render (durand, kappa) {} threads {t}: least {:.2} ms, median {:.2} ms (wall, 60 frames)",
+            Isa::detect(),
+            times[0],
+            times[30]
+        );
+    }
+}
+
+/// A uniform field's goal (model.md 6: the field over sqrt(rho)).
+fn uniform_goal(y: f32, r: f32) -> Thresholds {
+    Thresholds {
+        cones: f64::from(y) / 40.0,
+        rods: f64::from(r) / 40.0,
+    }
+}
+
+#[test]
+fn night_colours_are_gamut_mapped_keeping_hue_and_luminance() {
+    // A grey under candle light (L up, S down against D65) at mesopic and scotopic levels,
+    // viewer adapted to it. The rod term (Appendix 1) is far outside the display gamut (its
+    // red is negative: module `kernel`, docs/model.md "Night colours"); per-channel clipping
+    // would show it as a saturated cyan of higher luminance. The gamut mapping moves it toward
+    // its own grey: no channel below 0, the luminance and the hue direction kept.
+    let tint = [1.35f32, 0.85, 0.3];
+    let d = DisplayModel::new(DisplayParams::default()).unwrap();
+    let yw = d.luminance_row();
+    for lum in [1e-3f32, 1e-2, 0.1, 1.0] {
+        let lms: [f32; 3] = std::array::from_fn(|c| D65[c] * tint[c] * lum);
+        let y = 0.689903 * lms[0] + 0.348322 * lms[1];
+        // Scotopic luminance of candle light relative to its photopic: about 1.4 (a
+        // 1900 K source; D65 is 2.465).
+        let r = 1.4 * y;
+        let goal = uniform_goal(y, r);
+        let r1 = Renderer::new(1, 1, DisplayParams::default(), RenderSettings::default()).unwrap();
+        let k = r1
+            .kernel(&View::adapted(goal), d.reference_gains())
+            .unwrap();
+        let o = k.pixel([lms[0], lms[1], lms[2], r], y);
+        let c = o.hdr;
+        let yc = yw[0] * c[0] + yw[1] * c[1] + yw[2] * c[2];
+        let m = kernel::gamut_map(c, yw, false);
+        let ym = yw[0] * m[0] + yw[1] * m[1] + yw[2] * m[2];
+        // What per-channel clipping of negatives gives instead: its luminance.
+        let clip = c.map(|v| v.max(0.0));
+        let y_clip = yw[0] * clip[0] + yw[1] * clip[1] + yw[2] * clip[2];
+        println!(
+            "candle grey {lum} cd/m^2: hdr / Y = ({:.3}, {:.3}, {:.3}), mapped ({:.3}, {:.3}, {:.3}); clipping would make Y x{:.2}",
+            c[0] / yc,
+            c[1] / yc,
+            c[2] / yc,
+            m[0] / ym,
+            m[1] / ym,
+            m[2] / ym,
+            y_clip / yc
+        );
+        assert!(m.iter().all(|&v| v >= -1e-6 * yc), "{m:?}");
+        assert!((ym / yc - 1.0).abs() < 1e-4, "luminance {ym} vs {yc}");
+        // Same hue: the mapped colour lies on the segment from grey to the original.
+        let t = (m[0] - ym) / (c[0] - yc);
+        for ch in 0..3 {
+            let want = yc + t * (c[ch] - yc);
+            assert!((m[ch] - want).abs() < 1e-4 * yc, "{ch}: {m:?} {c:?}");
+        }
+        assert!((0.0..=1.0).contains(&t));
+        if lum <= 0.1 {
+            // Where the rods dominate the term is out of gamut: the mapping acts.
+            assert!(c.iter().any(|&v| v < 0.0), "{lum}: {c:?}");
+            assert!(t < 1.0);
+        }
+    }
+}
+
+#[test]
+fn gamut_map_known_answers() {
+    // Luminance weights (0.25, 0.5, 0.25) keep the arithmetic exact.
+    let yw = [0.25f32, 0.5, 0.25];
+    // In gamut: unchanged.
+    assert_eq!(
+        kernel::gamut_map([0.2, 0.4, 0.6], yw, true),
+        [0.2, 0.4, 0.6]
+    );
+    // (-0.2, 0.6, 0.6): Y = 0.4, t = 0.4 / 0.6 = 2/3: (0, 0.533, 0.533).
+    let m = kernel::gamut_map([-0.2, 0.6, 0.6], yw, true);
+    for (g, w) in m
+        .iter()
+        .zip([0.0, 0.4 + 0.2 * 2.0 / 3.0, 0.4 + 0.2 * 2.0 / 3.0])
+    {
+        assert!((g - w).abs() < 1e-6, "{m:?}");
+    }
+    // (1.4, 0.6, 0.2): Y = 0.7, upper t = 0.3 / 0.7: R = 1 exactly.
+    let m = kernel::gamut_map([1.4, 0.6, 0.2], yw, true);
+    assert!(
+        (m[0] - 1.0).abs() < 1e-6 && m[1] < 1.0 && m[2] > 0.2,
+        "{m:?}"
+    );
+    // Linear output keeps values above 1.
+    assert_eq!(
+        kernel::gamut_map([1.4, 0.6, 0.2], yw, false),
+        [1.4, 0.6, 0.2]
+    );
+    // Y >= 1: white; Y <= 0: black.
+    assert_eq!(kernel::gamut_map([3.0, 1.0, 1.0], yw, true), [1.5; 3]);
+    assert_eq!(kernel::gamut_map([-1.0, 0.0, 1.0], yw, true), [0.0; 3]);
+}
+
+/// A small deterministic generator for the random-input tests.
+struct Lcg(u64);
+
+impl Lcg {
+    fn unit(&mut self) -> f32 {
+        self.0 = self
+            .0
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        (self.0 >> 40) as f32 / (1u64 << 24) as f32
+    }
+    /// Log-uniform over 1e-6..1e4, with a few zeros, negatives and NaNs.
+    fn value(&mut self) -> f32 {
+        let u = self.unit();
+        if u < 0.02 {
+            0.0
+        } else if u < 0.04 {
+            -self.unit() * 0.01
+        } else if u < 0.045 {
+            f32::NAN
+        } else {
+            10f32.powf(-6.0 + 10.0 * self.unit())
+        }
+    }
+}
+
+#[test]
+fn vector_kernels_match_the_per_pixel_reference_on_random_inputs() {
+    // Tolerance: 2e-4 relative (plus 1e-7 of the pixel's scale absolute) on hdr, lum and post;
+    // 2e-4 on log10. The approximations (rsqrt, one-division s-) differ from the reference's
+    // by about 1e-5; near a threshold the taper's slope magnifies that, hence 2e-4.
+    let mut rng = Lcg(17);
+    let w = 16 * 9 + 7; // a padded tail block too
+    let mut lms_r_y: [Vec<f32>; 5] = std::array::from_fn(|_| vec![0.0; w]);
+    let mut mask = vec![0u8; w];
+    let d = DisplayModel::new(DisplayParams::default()).unwrap();
+    let mut checked = 0;
+    for case in 0..48 {
+        for i in 0..w {
+            // Coloured pixels around a grey of luminance lum (correlated channels, as real
+            // scenes have), a few independent ones.
+            let lum = rng.value();
+            let tint: [f32; 4] = std::array::from_fn(|_| 0.5 + rng.unit());
+            for c in 0..3 {
+                lms_r_y[c][i] = if i % 13 == 0 {
+                    rng.value()
+                } else {
+                    D65[c] * tint[c] * lum
+                };
+            }
+            lms_r_y[3][i] = 2.465 * lum * tint[3];
+            lms_r_y[4][i] = 0.689903 * lms_r_y[0][i] + 0.348322 * lms_r_y[1][i];
+            mask[i] = u8::from(rng.unit() < 0.03) * 8;
+        }
+        let mode = [Mode::Full, Mode::Photopic, Mode::Scotopic][case % 3];
+        let purkinje = PurkinjeParams {
+            rod_saturation: if case % 4 == 3 {
+                crate::model::purkinje::RodSaturation::None
+            } else {
+                crate::model::purkinje::RodSaturation::default()
+            },
+            gain_exponent: if case % 5 == 4 { -0.45 } else { -0.5 },
+            ..PurkinjeParams::default()
+        };
+        let goal = Thresholds {
+            cones: 10f64.powf(-4.0 + 6.0 * f64::from(rng.unit())),
+            rods: 10f64.powf(-5.0 + 4.0 * f64::from(rng.unit())),
+        };
+        let now = if case % 2 == 0 {
+            goal
+        } else {
+            Thresholds {
+                cones: goal.cones * 10f64.powf(f64::from(rng.unit()) * 2.0 - 0.5),
+                rods: goal.rods * 10f64.powf(f64::from(rng.unit()) * 2.0 - 0.5),
+            }
+        };
+        let settings = RenderSettings {
+            mode,
+            purkinje,
+            ..RenderSettings::default()
+        };
+        let r = Renderer::new(w, 1, DisplayParams::default(), settings).unwrap();
+        let k = r.kernel(&View { now, goal }, d.reference_gains()).unwrap();
+        let fr = kernel::Frame::new(&k);
+        let inp = kernel::RowIn {
+            lmsry: [
+                &lms_r_y[0],
+                &lms_r_y[1],
+                &lms_r_y[2],
+                &lms_r_y[3],
+                &lms_r_y[4],
+            ],
+            mask: &mask,
+        };
+        let run = |isa: Isa| {
+            let mut b: [Vec<f32>; 6] = std::array::from_fn(|_| vec![0.0; w]);
+            let [r0, r1, r2, lum, log, post] = &mut b;
+            let acc = kernel::full_row(
+                isa,
+                &k,
+                &fr,
+                inp,
+                &mut kernel::RowOut {
+                    rgb: [r0, r1, r2],
+                    lum,
+                    log,
+                    post,
+                },
+            );
+            let mut samples = vec![0.0; w];
+            kernel::log_row(isa, &k, &fr, inp, &mut samples);
+            (b, acc, samples)
+        };
+        let (want, want_acc, want_log) = run(Isa::Scalar);
+        for isa in Isa::all_supported().filter(|&i| i != Isa::Scalar) {
+            let (got, acc, log) = run(isa);
+            let mut log_mismatch = 0;
+            for i in 0..w {
+                let scale = 1e-7 * (lms_r_y[4][i].abs() + lms_r_y[3][i].abs()).max(1e-12);
+                for (p, name) in [(0, "r"), (1, "g"), (2, "b"), (3, "lum"), (5, "post")] {
+                    let (g, e) = (got[p][i], want[p][i]);
+                    let tol = if p == 5 {
+                        2e-4 * e.abs() + 1e-6
+                    } else {
+                        2e-4 * e.abs() + scale
+                    };
+                    assert!(
+                        (g - e).abs() <= tol || (g.is_nan() && e.is_nan()),
+                        "case {case} {isa} {mode:?} px {i} {name}: {g} vs {e} (inputs {:?})",
+                        lms_r_y.iter().map(|p| p[i]).collect::<Vec<_>>()
+                    );
+                }
+                let (g, e) = (got[4][i], want[4][i]);
+                if g.is_finite() != e.is_finite() {
+                    // Only at the edge of visibility: a luminance within rounding of 0.
+                    assert!(
+                        got[3][i].abs().max(want[3][i].abs()) <= scale,
+                        "case {case} px {i}"
+                    );
+                    log_mismatch += 1;
+                } else if g.is_finite() {
+                    assert!(
+                        (g - e).abs() < 2e-4,
+                        "case {case} {isa} px {i} log: {g} vs {e}"
+                    );
+                }
+                // Pass 1's samples are the same numbers as pass 2's log.
+                assert_eq!(log[i].to_bits(), g.to_bits(), "case {case} {isa} px {i}");
+                let _ = want_log[i];
+                checked += 1;
+            }
+            assert!(acc.visible.abs_diff(want_acc.visible) <= log_mismatch);
+            assert!(
+                (acc.kappa_sum - want_acc.kappa_sum).abs() <= 1e-3 * want_acc.kappa_sum.max(1.0),
+                "{acc:?} vs {want_acc:?}"
+            );
+        }
+    }
+    assert!(checked > 0 || Isa::detect() == Isa::Scalar);
+}
+
+#[test]
+fn vector_finish_and_slice_match_their_references() {
+    // The final step: codes equal the reference's (the table index is the same number).
+    let w = 203;
+    let mut rng = Lcg(3);
+    let enc = Encoder::new(Transfer::Srgb);
+    for v in (0..=100_000)
+        .map(|i| i as f32 / 100_000.0)
+        .chain([f32::NAN, -1.0, 2.0, f32::INFINITY])
+    {
+        assert_eq!(kernel::encode_index(v) as usize, Encoder::index(v), "{v}");
+    }
+    let rgb: [Vec<f32>; 3] =
+        std::array::from_fn(|_| (0..w).map(|_| rng.unit() * 1.4 - 0.2).collect());
+    let gains: Vec<f32> = (0..w).map(|_| rng.unit() * 2.0).collect();
+    let post: Vec<f32> = (0..w).map(|_| rng.unit()).collect();
+    let mask: Vec<u8> = (0..w).map(|i| u8::from(i % 17 == 0)).collect();
+    let k = kernel::FinishK {
+        dim: 0.9,
+        yw: DisplayModel::new(DisplayParams::default())
+            .unwrap()
+            .luminance_row(),
+    };
+    let inp = kernel::FinishIn {
+        gains: &gains,
+        post: &post,
+        rgb: [&rgb[0], &rgb[1], &rgb[2]],
+        mask: &mask,
+    };
+    let mut idx = vec![0u32; 3 * w];
+    let mut want = vec![0u8; 3 * w];
+    let sat = kernel::finish_rgb8(Isa::Scalar, &k, inp, &enc, &mut idx, &mut want);
+    assert_eq!(sat, 12);
+    for isa in Isa::all_supported() {
+        let mut got = vec![0u8; 3 * w];
+        assert_eq!(
+            kernel::finish_rgb8(isa, &k, inp, &enc, &mut idx, &mut got),
+            12
+        );
+        assert_eq!(got, want, "{isa}");
+    }
+
+    // The Durand slice: every ISA's gains against the per-pixel trilinear reference.
+    let (w, h) = (320, 180);
+    let (lmsr, y, mask) = evening(w, h);
+    let mut r = Renderer::new(w, h, DisplayParams::default(), RenderSettings::default()).unwrap();
+    let mut out = vec![0u8; 3 * w * h];
+    let view = adapting_view();
+    r.render(&lmsr, &y, &mask, &view, None, Output::Rgb8(&mut out))
+        .unwrap();
+    let mut want_all = None;
+    for isa in Isa::all_supported() {
+        r.set_isa(isa).unwrap();
+        let mut o = vec![0u8; 3 * w * h];
+        r.render(&lmsr, &y, &mask, &view, None, Output::Rgb8(&mut o))
+            .unwrap();
+        match &want_all {
+            None => want_all = Some(o),
+            Some(wa) => {
+                // The whole frame: at most one code apart from the scalar references, rarely.
+                let diff = o.iter().zip(wa).filter(|(a, b)| a != b).count();
+                assert!(o.iter().zip(wa).all(|(a, b)| a.abs_diff(*b) <= 1), "{isa}");
+                assert!(diff * 100 < o.len(), "{isa}: {diff} of {} differ", o.len());
+            }
+        }
+    }
 }

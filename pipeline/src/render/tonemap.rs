@@ -19,6 +19,7 @@
 //! A frame with no time step (a still, or the first frame) sets the anchor directly.
 
 use crate::error::PipelineError;
+use crate::isa::Isa;
 
 /// Per-frame statistics of the tone mapper's input, gathered by the render pass that writes
 /// it (so the tone mapper needs no pass of its own to find them).
@@ -61,14 +62,20 @@ impl ToneStats {
     }
 }
 
-/// One frame as a tone mapper sees it. `log_lum[i]` is `log10(lum[i])` where the pixel takes
-/// part in the statistics, and `-inf` where it does not (black, below threshold, saturated).
+/// One frame as a tone mapper's analysis sees it: the log10 luminance of a regular subsample
+/// of the pixels (every `step`-th pixel of every `step`-th row, the step the tone mapper asks
+/// for with [`ToneMap::sample_step`]), `-inf` where a pixel takes no part (black, below
+/// threshold, saturated), and their statistics.
 #[derive(Debug, Clone, Copy)]
 pub struct ToneInput<'a> {
+    /// The frame's size in pixels.
     pub width: usize,
     pub height: usize,
-    pub lum: &'a [f32],
-    pub log_lum: &'a [f32],
+    /// `samples[sy * sample_width + sx]` is pixel `(sx * step, sy * step)`, with
+    /// `sample_width = ceil(width / step)` and `ceil(height / step)` rows.
+    pub samples: &'a [f32],
+    pub step: usize,
+    /// Statistics of the finite samples.
     pub stats: ToneStats,
     /// Real time since the previous frame, s; `None` for a still or after a reset: the
     /// temporal filters then take this frame's statistics as they are.
@@ -77,17 +84,46 @@ pub struct ToneInput<'a> {
     pub threads: usize,
 }
 
+impl ToneInput<'_> {
+    /// Samples per row.
+    pub fn sample_width(&self) -> usize {
+        self.width.div_ceil(self.step)
+    }
+}
+
 /// A tone-mapping operator (`hdrToLdr`).
 pub trait ToneMap: Send + Sync + std::fmt::Debug {
     /// The command-line name.
     fn name(&self) -> &'static str;
+    /// The subsampling step of the analysis input (1 = every pixel).
+    fn sample_step(&self) -> usize;
     /// Gathers this frame's statistics. Allocates nothing.
     fn analyse(&mut self, input: &ToneInput<'_>);
-    /// Writes the gains of row `y` (`lum` and `log_lum` are that row). Allocates nothing.
-    fn gains_row(&self, y: usize, lum: &[f32], log_lum: &[f32], out: &mut [f32]);
+    /// Length of the per-band scratch that [`ToneMap::gains_row`] needs (made once by the
+    /// caller).
+    fn scratch_len(&self) -> usize {
+        0
+    }
+    /// Writes the gains of row `y` (`lum` and `log_lum` are that row at full resolution) with
+    /// the instruction set `isa` (`Scalar`: the per-pixel reference). Allocates nothing.
+    fn gains_row(
+        &self,
+        isa: Isa,
+        y: usize,
+        lum: &[f32],
+        log_lum: &[f32],
+        scratch: &mut [f32],
+        out: &mut [f32],
+    );
     /// Forgets the temporal state (e.g. after a scene cut).
     fn reset(&mut self);
 }
+
+/// The analysis step of the global operators. Why 2: their only statistic is the
+/// log-average, and a quarter of the pixels of a frame (a quarter million at 1320x736) gives
+/// it to far better than an 8-bit code; the renderer then evaluates Algorithm 1 for the
+/// analysis on a quarter of the pixels only.
+pub const GLOBAL_SAMPLE_STEP: usize = 2;
 
 /// An exponential filter in log10 units over real time (the temporally stable normalisation).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -165,8 +201,19 @@ impl ToneMap for NoTone {
     fn name(&self) -> &'static str {
         "none"
     }
+    fn sample_step(&self) -> usize {
+        GLOBAL_SAMPLE_STEP
+    }
     fn analyse(&mut self, _input: &ToneInput<'_>) {}
-    fn gains_row(&self, _y: usize, _lum: &[f32], _log_lum: &[f32], out: &mut [f32]) {
+    fn gains_row(
+        &self,
+        _isa: Isa,
+        _y: usize,
+        _lum: &[f32],
+        _log_lum: &[f32],
+        _scratch: &mut [f32],
+        out: &mut [f32],
+    ) {
         out.fill(self.gain);
     }
     fn reset(&mut self) {}
@@ -221,6 +268,9 @@ impl ToneMap for Reinhard {
     fn name(&self) -> &'static str {
         "reinhard"
     }
+    fn sample_step(&self) -> usize {
+        GLOBAL_SAMPLE_STEP
+    }
     fn analyse(&mut self, input: &ToneInput<'_>) {
         if input.stats.count == 0 {
             return;
@@ -229,7 +279,16 @@ impl ToneMap for Reinhard {
         let a = self.anchor.update(mean, input.dt_s);
         self.scale = (self.params.key / 10f64.powf(a)) as f32;
     }
-    fn gains_row(&self, _y: usize, lum: &[f32], _log_lum: &[f32], out: &mut [f32]) {
+    fn gains_row(
+        &self,
+        _isa: Isa,
+        _y: usize,
+        lum: &[f32],
+        _log_lum: &[f32],
+        _scratch: &mut [f32],
+        out: &mut [f32],
+    ) {
+        // Plain lane loop: it vectorises in any build.
         let s = self.scale;
         for (g, &l) in out.iter_mut().zip(lum) {
             *g = s / (1.0 + s * l.max(0.0));
@@ -270,8 +329,8 @@ mod tests {
         let input = ToneInput {
             width: 3,
             height: 1,
-            lum: &lum,
-            log_lum: &log,
+            samples: &log,
+            step: 1,
             stats,
             dt_s: None,
             threads: 1,
@@ -279,7 +338,7 @@ mod tests {
         let mut r = Reinhard::new(ReinhardParams::default()).unwrap();
         r.analyse(&input);
         let mut g = [0.0f32; 3];
-        r.gains_row(0, &lum, &log, &mut g);
+        r.gains_row(Isa::detect(), 0, &lum, &log, &mut [], &mut g);
         let want = 0.18 / 1.18 / 100.0;
         assert!((g[2] / want - 1.0).abs() < 1e-5, "{g:?}");
         // Monotonic output luminance, below 1.
@@ -291,7 +350,7 @@ mod tests {
         .is_err());
         let mut n = NoTone::new(200.0).unwrap();
         n.analyse(&input);
-        n.gains_row(0, &lum, &log, &mut g);
+        n.gains_row(Isa::detect(), 0, &lum, &log, &mut [], &mut g);
         assert_eq!(g, [0.005; 3]);
         assert!(NoTone::new(-1.0).is_err());
     }

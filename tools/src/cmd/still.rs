@@ -14,7 +14,7 @@ use std::path::{Path, PathBuf};
 use clap::Args;
 use mesopic_calibration::Calibration;
 use mesopic_pipeline::pipeline::{Pipeline, PipelineSettings, StartState};
-use mesopic_pipeline::render::{Mode, RenderSettings, ToneMapKind};
+use mesopic_pipeline::render::{MesopicCompression, Mode, RenderSettings, ToneMapKind};
 use mesopic_pipeline::{FrameMeta, MosaicView, Rgbp};
 
 use super::adaptation::parse_field;
@@ -61,6 +61,15 @@ pub struct StillArgs {
     /// reinhard (global, Reinhard et al. 2002), none (cd/m^2 1:1 up to the display's peak).
     #[arg(long, default_value = "durand", value_name = "TONEMAP")]
     pub tonemap: String,
+    /// The paper's "compress mesopic and scotopic values as done in Kirk et al." (section
+    /// 6.1): off (the default), dim (the image dims by 0.25 decade per decade of adaptation
+    /// below 3 cd/m^2), or dim:PHOTOPIC_CD:EXPONENT.
+    #[arg(
+        long,
+        default_value = "off",
+        value_name = "off|dim[:PHOTOPIC_CD:EXPONENT]"
+    )]
+    pub mesopic_compression: MesopicCompression,
     /// Also write the merged RGBP radiance (absolute units: the calibration's scale applied),
     /// .exr float32 (channels R,G,B,A = R,G,B,P) or .tiff 16-bit.
     #[arg(long, value_name = "X.exr")]
@@ -172,6 +181,7 @@ pub fn run(args: &StillArgs) -> Result<(), CmdError> {
             mode,
             tonemap,
             pupil: pupil(&cal),
+            mesopic_compression: args.mesopic_compression,
             ..RenderSettings::default()
         },
         ..PipelineSettings::default()

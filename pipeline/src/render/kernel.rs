@@ -1,0 +1,839 @@
+//! The vector per-pixel passes of the renderer: Algorithm 1 and the video rule on blocks of
+//! [`N`] pixels in structure-of-arrays form, and the final gain / gamut / encode step, each
+//! compiled for AVX2, SSE4.1 and NEON by [`multiversion!`] and chosen by [`Isa`] at run time.
+//!
+//! The per-pixel references are [`super::brightness::Kernel`] (Algorithm 1, kappa) and
+//! [`super::encode::Encoder::encode`] with [`gamut_map`] (the final step): `Isa::Scalar` runs
+//! them, and the tests in `render/tests.rs` check every vector kernel against them on random
+//! inputs.
+//!
+//! What makes the vector kernels fast (and equal to the references up to f32 rounding):
+//! - every per-frame constant is folded once per frame into a [`Frame`]: the pupil area and
+//!   the troland factors into the gain-control terms, the Purkinje opponent algebra (Eq. 28-32)
+//!   and the rod display matrix into one 3x3 matrix on the three gain-control values, the rod
+//!   saturation into one reciprocal;
+//! - the lane loops are branch-free (selects compile to blends), with
+//!   [`fastmath`] instead of libm (`exp2`, `log2`, `rsqrt` by bit tricks and short series);
+//! - per block of 16 pixels, one test skips work no lane needs: `s-` when every lane is above
+//!   `t1` (1) or at/below `t0` (0), `s+` when no lane reaches `t2`, the Purkinje gain control
+//!   when no lane's rods are visible. The skipped lanes get exactly the values the full
+//!   computation gives.
+
+// Lane loops index several fixed-size arrays by the lane (reads clearer than zips of five
+// iterators, and vectorises the same); comparisons are written negated on purpose where NaN
+// must land on one side.
+#![allow(clippy::needless_range_loop, clippy::neg_cmp_op_on_partial_ord)]
+
+use super::brightness::{Kernel, Mode, PurkinjeF32, Rendering, ScaleF32};
+use super::display::PixelMatrix;
+use super::encode::LUT_LEN;
+use super::fastmath;
+use super::simd::multiversion;
+use crate::isa::Isa;
+
+/// Pixels per block. Why 16: two AVX2 vectors (four SSE/NEON vectors) per operation, enough
+/// to hide latencies, and the block-level skips stay likely to apply (16 neighbouring pixels
+/// of one row usually share their side of a threshold).
+pub(crate) const N: usize = 16;
+
+/// One rendering's constants in the form the block code uses.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct Rend {
+    pub(crate) cones: ScaleF32,
+    pub(crate) rods: ScaleF32,
+    /// `0.33 A` (gain times pupil area): the cone trolands' share of Eq. 27's bracket.
+    ga: f32,
+    /// `0.33 kappa_c A`: the rod trolands' share, per cone class.
+    gk: [f32; 3],
+    /// Rod display RGB per unit of `r_eff` as a linear map of `p_c = bracket_c^-0.5`
+    /// (Eq. 27's `1 / m_c`, the opponent rows Eq. 29-31, the inverse Eq. 32 and the rod
+    /// display matrix multiplied together).
+    k: [[f32; 3]; 3],
+    /// The luminance row of `k`.
+    kl: [f32; 3],
+}
+
+impl Rend {
+    fn new(r: &Rendering, rods: &PixelMatrix) -> Rend {
+        let p: &PurkinjeF32 = &r.purkinje;
+        // The shift per unit r_eff for p = e_j (linear in p): Eq. 27's 1/m_c, 29-32.
+        let t: [[f64; 3]; 3] = std::array::from_fn(|j| {
+            let mut g = [0.0f64; 3];
+            g[j] = f64::from(p.inv_m[j]);
+            let alpha = f64::from(p.alpha);
+            let lum = alpha * g[0] + (1.0 - alpha) * g[1];
+            let rho = p.rho.map(f64::from);
+            let o1 = f64::from(p.xk1) * (rho[0] * g[1] - rho[1] * g[0]);
+            let o2 = f64::from(p.y) * (rho[2] * g[2] - f64::from(p.k1) * rho[3] * lum);
+            let o3 = f64::from(p.z) * lum;
+            [0.5 * (o3 - o1), 0.5 * (o1 + o3), o2 + o3]
+        });
+        let k: [[f32; 3]; 3] = std::array::from_fn(|i| {
+            std::array::from_fn(|j| {
+                (0..3)
+                    .map(|c| f64::from(rods.m[i][c]) * t[j][c])
+                    .sum::<f64>() as f32
+            })
+        });
+        let kl: [f32; 3] = std::array::from_fn(|j| {
+            (0..3).map(|c| f64::from(rods.y[c]) * t[j][c]).sum::<f64>() as f32
+        });
+        let ga = f64::from(p.gain) * f64::from(p.area);
+        Rend {
+            cones: r.cones,
+            rods: r.rods,
+            ga: ga as f32,
+            gk: p.kappa.map(|k| (ga * f64::from(k)) as f32),
+            k,
+            kl,
+        }
+    }
+}
+
+/// Everything the block kernel needs for one frame (built once per frame from [`Kernel`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct Frame {
+    mode: Mode,
+    cones: PixelMatrix,
+    /// `1 / half_saturation` of the rod saturation (0 without saturation): `r_eff = R / (1 +
+    /// R / h)`, the same as `R h / (h + R)`.
+    inv_h: f32,
+    /// Eq. 27's exponent, and whether it is the default -0.5 (then `rsqrt`).
+    exponent: f32,
+    sqrt: bool,
+    goal: Rend,
+    now: Option<Rend>,
+}
+
+impl Frame {
+    pub(crate) fn new(k: &Kernel) -> Frame {
+        let p = &k.goal.purkinje;
+        Frame {
+            mode: k.mode,
+            cones: k.cones,
+            inv_h: p.half_saturation.map_or(0.0, |h| 1.0 / h),
+            exponent: p.exponent,
+            sqrt: p.sqrt_path,
+            goal: Rend::new(&k.goal, &k.rods),
+            now: k.now.as_ref().map(|r| Rend::new(r, &k.rods)),
+        }
+    }
+}
+
+/// `max(v, 0)` with NaN to 0, as one vector max.
+#[inline(always)]
+fn pos(v: f32) -> f32 {
+    if v > 0.0 {
+        v
+    } else {
+        0.0
+    }
+}
+
+/// `s-` (Eq. 21) with one division for the two fractions of the exponent.
+#[inline(always)]
+fn minus_lane(s: &ScaleF32, x: f32) -> f32 {
+    let inside = x > s.t0 && x < s.t1;
+    // Outside lanes are evaluated at the middle (exponent 0) and then replaced.
+    let xi = if inside { x } else { s.t0 + 0.5 * s.w };
+    let (a, b) = (xi - s.t0, xi - s.t1);
+    let z = s.w * (a + b) / (a * b);
+    // Above 40 the taper is below 4e-18: 0, so no subnormal reaches the products downstream.
+    let zc = if z < 40.0 { z } else { 40.0 };
+    let taper = 1.0 / (fastmath::exp(zc) + 1.0);
+    let v = if inside && z < 40.0 { taper } else { 0.0 };
+    if x >= s.t1 {
+        1.0
+    } else {
+        v
+    }
+}
+
+/// `s+` (model.md's reading of Eq. 22).
+#[inline(always)]
+fn plus_lane(s: &ScaleF32, x: f32) -> f32 {
+    let xm = if x > s.t2 { x } else { s.t2 };
+    let u = xm * s.inv_t2;
+    let v = (1.0 + fastmath::powf(u - 1.0 + s.c, s.alpha1) - s.c_pow) / u;
+    if x >= s.t2 {
+        v
+    } else {
+        1.0
+    }
+}
+
+#[inline(always)]
+fn minus_block(s: &ScaleF32, x: &[f32; N], out: &mut [f32; N]) {
+    // Boolean reductions (no counters: the test profile's overflow checks would keep a
+    // counter from vectorising).
+    let (mut all_hi, mut all_lo) = (true, true);
+    for &v in x {
+        all_hi &= v >= s.t1;
+        all_lo &= !(v > s.t0);
+    }
+    if all_hi {
+        *out = [1.0; N];
+    } else if all_lo {
+        *out = [0.0; N];
+    } else {
+        for i in 0..N {
+            out[i] = minus_lane(s, x[i]);
+        }
+    }
+}
+
+/// `s+` of a block; false when no lane reaches `t2` (all 1).
+#[inline(always)]
+fn plus_block(s: &ScaleF32, x: &[f32; N], out: &mut [f32; N]) -> bool {
+    let mut any = false;
+    for &v in x {
+        any |= v >= s.t2;
+    }
+    if !any {
+        *out = [1.0; N];
+    } else {
+        for i in 0..N {
+            out[i] = plus_lane(s, x[i]);
+        }
+    }
+    any
+}
+
+/// One block's inputs.
+pub(crate) struct BlockIn<'a> {
+    pub(crate) l: &'a [f32; N],
+    pub(crate) m: &'a [f32; N],
+    pub(crate) s: &'a [f32; N],
+    pub(crate) r: &'a [f32; N],
+    pub(crate) y: &'a [f32; N],
+    pub(crate) mask: &'a [u8; N],
+}
+
+/// One block's outputs (see [`super::brightness::PixelOut`]; `log` is `log10(lum)` or `-inf`
+/// where the pixel takes no part in the statistics).
+pub(crate) struct BlockOut {
+    pub(crate) rgb: [[f32; N]; 3],
+    pub(crate) lum: [f32; N],
+    pub(crate) log: [f32; N],
+    pub(crate) post: [f32; N],
+    pub(crate) kappa: [f32; N],
+}
+
+impl BlockOut {
+    pub(crate) fn new() -> BlockOut {
+        BlockOut {
+            rgb: [[0.0; N]; 3],
+            lum: [0.0; N],
+            log: [0.0; N],
+            post: [0.0; N],
+            kappa: [0.0; N],
+        }
+    }
+}
+
+/// The scaling factors and rod terms of one rendering for a block.
+struct Terms {
+    /// Whether some lane's `s+` is not 1 (else `sp` is all 1 and kappa = post).
+    plus_active: bool,
+    smc: [f32; N],
+    sp: [f32; N],
+    smr: [f32; N],
+    /// `r_eff * kl . p` (the rod luminance before `s-`).
+    rod_lum: [f32; N],
+    /// Eq. 27's `p_c` (zero where no lane's rods are visible).
+    p: [[f32; N]; 3],
+}
+
+#[inline(always)]
+fn terms(
+    f: &Frame,
+    rd: &Rend,
+    inp: &BlockIn<'_>,
+    c: &[[f32; N]; 3],
+    reff: &[f32; N],
+    want_plus: bool,
+) -> Terms {
+    let mut t = Terms {
+        plus_active: false,
+        smc: [0.0; N],
+        sp: [1.0; N],
+        smr: [0.0; N],
+        rod_lum: [0.0; N],
+        p: [[0.0; N]; 3],
+    };
+    if f.mode != Mode::Scotopic {
+        minus_block(&rd.cones, inp.y, &mut t.smc);
+        if want_plus {
+            t.plus_active = plus_block(&rd.cones, inp.y, &mut t.sp);
+        }
+    }
+    if f.mode != Mode::Photopic {
+        minus_block(&rd.rods, inp.r, &mut t.smr);
+        let mut seen = false;
+        for &v in &t.smr {
+            seen |= v != 0.0;
+        }
+        if seen {
+            for ch in 0..3 {
+                let (ga, gk) = (rd.ga, rd.gk[ch]);
+                let p = &mut t.p[ch];
+                if f.sqrt {
+                    for i in 0..N {
+                        p[i] = fastmath::rsqrt(1.0 + ga * c[ch][i] + gk * reff[i]);
+                    }
+                } else {
+                    for i in 0..N {
+                        p[i] = fastmath::powf(1.0 + ga * c[ch][i] + gk * reff[i], f.exponent);
+                    }
+                }
+            }
+            for i in 0..N {
+                t.rod_lum[i] =
+                    reff[i] * (rd.kl[0] * t.p[0][i] + rd.kl[1] * t.p[1][i] + rd.kl[2] * t.p[2][i]);
+            }
+        }
+    }
+    t
+}
+
+/// Algorithm 1 at `l(inf)` and kappa for one block. `FULL = false` computes only `lum` and
+/// `log` (the tone mapper's samples).
+#[inline(always)]
+pub(crate) fn block<const FULL: bool>(f: &Frame, inp: &BlockIn<'_>, o: &mut BlockOut) {
+    let mut c = [[0.0f32; N]; 3];
+    let mut reff = [0.0f32; N];
+    for i in 0..N {
+        c[0][i] = pos(inp.l[i]);
+        c[1][i] = pos(inp.m[i]);
+        c[2][i] = pos(inp.s[i]);
+        let r = pos(inp.r[i]);
+        reff[i] = r / (1.0 + r * f.inv_h);
+    }
+    let mut ycc = [0.0f32; N];
+    if f.mode != Mode::Scotopic {
+        let cy = f.cones.y;
+        for i in 0..N {
+            ycc[i] = cy[0] * inp.l[i] + cy[1] * inp.m[i] + cy[2] * inp.s[i];
+        }
+    }
+    let g = terms(f, &f.goal, inp, &c, &reff, FULL);
+    for i in 0..N {
+        o.lum[i] = ycc[i] * g.smc[i] + g.rod_lum[i] * g.smr[i];
+    }
+    if FULL {
+        let cm = f.cones.m;
+        let k = f.goal.k;
+        for ch in 0..3 {
+            let out = &mut o.rgb[ch];
+            if f.mode == Mode::Scotopic {
+                *out = [0.0; N];
+            } else {
+                for i in 0..N {
+                    out[i] = (cm[ch][0] * inp.l[i] + cm[ch][1] * inp.m[i] + cm[ch][2] * inp.s[i])
+                        * g.smc[i];
+                }
+            }
+            for i in 0..N {
+                let rod =
+                    reff[i] * (k[ch][0] * g.p[0][i] + k[ch][1] * g.p[1][i] + k[ch][2] * g.p[2][i]);
+                out[i] += rod * g.smr[i];
+            }
+        }
+    }
+    // (No closures here: a closure is not inlined into the target-feature copies and would
+    // be compiled for the baseline instruction set.)
+    let mut now = None;
+    if FULL {
+        if let Some(rd) = &f.now {
+            let t = terms(f, rd, inp, &c, &reff, true);
+            let mut lum_t = [0.0f32; N];
+            for i in 0..N {
+                lum_t[i] = pos(ycc[i] * t.smc[i] + t.rod_lum[i] * t.smr[i]) * t.sp[i];
+            }
+            now = Some(lum_t);
+        }
+    }
+    for i in 0..N {
+        let keep = inp.mask[i] == 0;
+        let lum = o.lum[i];
+        let lk = if keep { lum } else { 0.0 };
+        let valid = (f32::MIN_POSITIVE..f32::INFINITY).contains(&lk);
+        let safe_log = if lk > f32::MIN_POSITIVE {
+            lk
+        } else {
+            f32::MIN_POSITIVE
+        };
+        let lg = fastmath::log10(safe_log);
+        o.log[i] = if valid { lg } else { f32::NEG_INFINITY };
+        o.lum[i] = lk;
+    }
+    if FULL {
+        for i in 0..N {
+            let keep = inp.mask[i] == 0;
+            for ch in 0..3 {
+                o.rgb[ch][i] = if keep { o.rgb[ch][i] } else { 0.0 };
+            }
+        }
+        match &now {
+            None => {
+                for i in 0..N {
+                    let lk = o.lum[i];
+                    o.post[i] = if lk > 0.0 { g.sp[i] } else { 0.0 };
+                    o.kappa[i] = if o.log[i] > f32::NEG_INFINITY {
+                        1.0
+                    } else {
+                        0.0
+                    };
+                }
+            }
+            Some(num) => {
+                for i in 0..N {
+                    let lk = o.lum[i];
+                    let visible = lk > 0.0;
+                    let safe = if visible { lk } else { 1.0 };
+                    let post = num[i] / safe;
+                    o.post[i] = if visible { post } else { 0.0 };
+                }
+                // kappa = post / s+ (for the report), a division only where s+ is not 1.
+                if g.plus_active {
+                    for i in 0..N {
+                        let kappa = o.post[i] / g.sp[i];
+                        o.kappa[i] = if o.log[i] > f32::NEG_INFINITY {
+                            kappa
+                        } else {
+                            0.0
+                        };
+                    }
+                } else {
+                    for i in 0..N {
+                        o.kappa[i] = if o.log[i] > f32::NEG_INFINITY {
+                            o.post[i]
+                        } else {
+                            0.0
+                        };
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// One row's outputs of pass 2, all of the row's length.
+pub(crate) struct RowOut<'a> {
+    pub(crate) rgb: [&'a mut [f32]; 3],
+    pub(crate) lum: &'a mut [f32],
+    pub(crate) log: &'a mut [f32],
+    pub(crate) post: &'a mut [f32],
+}
+
+/// One row's inputs (L, M, S, R, Y and the saturation mask), all of one length.
+#[derive(Clone, Copy)]
+pub(crate) struct RowIn<'a> {
+    pub(crate) lmsry: [&'a [f32]; 5],
+    pub(crate) mask: &'a [u8],
+}
+
+/// What a row adds to the frame's report: pixels taking part, and their kappa sum.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub(crate) struct RowAcc {
+    pub(crate) visible: u64,
+    pub(crate) kappa_sum: f64,
+}
+
+#[inline(always)]
+fn lanes(s: &[f32]) -> &[f32; N] {
+    // Callers pass exactly N values (`chunks_exact` or a padded block).
+    s.try_into().expect("a block of N lanes")
+}
+
+/// Where [`for_blocks`] puts each block's results (a trait, not a closure: see [`block`]).
+trait Store {
+    fn store(&mut self, x: usize, n: usize, o: &BlockOut);
+}
+
+/// Pass 2's row outputs and counts.
+struct FullStore<'a, 'b> {
+    out: &'a mut RowOut<'b>,
+    acc: RowAcc,
+}
+
+impl Store for FullStore<'_, '_> {
+    #[inline(always)]
+    fn store(&mut self, x: usize, n: usize, o: &BlockOut) {
+        let out = &mut *self.out;
+        for ch in 0..3 {
+            out.rgb[ch][x..x + n].copy_from_slice(&o.rgb[ch][..n]);
+        }
+        out.lum[x..x + n].copy_from_slice(&o.lum[..n]);
+        out.log[x..x + n].copy_from_slice(&o.log[..n]);
+        out.post[x..x + n].copy_from_slice(&o.post[..n]);
+        let (mut vis, mut ks) = (0u32, 0.0f32);
+        for i in 0..n {
+            vis = vis.wrapping_add(u32::from(o.log[i] > f32::NEG_INFINITY));
+            ks += o.kappa[i];
+        }
+        self.acc.visible += u64::from(vis);
+        self.acc.kappa_sum += f64::from(ks);
+    }
+}
+
+/// Pass 1's log row.
+struct LogStore<'a>(&'a mut [f32]);
+
+impl Store for LogStore<'_> {
+    #[inline(always)]
+    fn store(&mut self, x: usize, n: usize, o: &BlockOut) {
+        self.0[x..x + n].copy_from_slice(&o.log[..n]);
+    }
+}
+
+/// Runs the block kernel on every block of the row (a padded block for the tail) and hands
+/// each result to `sink`: the body of the row drivers below.
+#[inline(always)]
+fn for_blocks<const FULL: bool, S: Store>(fr: &Frame, inp: RowIn<'_>, sink: &mut S) {
+    let w = inp.mask.len();
+    let mut o = BlockOut::new();
+    let mut x = 0;
+    while x + N <= w {
+        let [l, m, s, r, y] = [
+            lanes(&inp.lmsry[0][x..x + N]),
+            lanes(&inp.lmsry[1][x..x + N]),
+            lanes(&inp.lmsry[2][x..x + N]),
+            lanes(&inp.lmsry[3][x..x + N]),
+            lanes(&inp.lmsry[4][x..x + N]),
+        ];
+        let mask: &[u8; N] = inp.mask[x..x + N].try_into().expect("N lanes");
+        block::<FULL>(
+            fr,
+            &BlockIn {
+                l,
+                m,
+                s,
+                r,
+                y,
+                mask,
+            },
+            &mut o,
+        );
+        sink.store(x, N, &o);
+        x += N;
+    }
+    if x < w {
+        let n = w - x;
+        let mut pad = [[0.0f32; N]; 5];
+        for (p, src) in pad.iter_mut().zip(inp.lmsry) {
+            p[..n].copy_from_slice(&src[x..w]);
+        }
+        // Padding lanes are masked: they compute zeros and are not stored.
+        let mut mask = [1u8; N];
+        mask[..n].copy_from_slice(&inp.mask[x..w]);
+        let [l, m, s, r, y] = &pad;
+        block::<FULL>(
+            fr,
+            &BlockIn {
+                l,
+                m,
+                s,
+                r,
+                y,
+                mask: &mask,
+            },
+            &mut o,
+        );
+        sink.store(x, n, &o);
+    }
+}
+
+multiversion! {
+    /// Pass 2's kernel on one row (vector; see [`reference_row`]).
+    fn full_row_simd(fr: &Frame, inp: RowIn<'_>, out: &mut RowOut<'_>) -> RowAcc {
+        let mut sink = FullStore { out, acc: RowAcc::default() };
+        for_blocks::<true, _>(fr, inp, &mut sink);
+        sink.acc
+    }
+}
+
+multiversion! {
+    /// Pass 1's kernel on one row of samples: `log10` of the luminance at `l(inf)` (vector;
+    /// see [`reference_log_row`]).
+    fn log_row_simd(fr: &Frame, inp: RowIn<'_>, log: &mut [f32]) {
+        for_blocks::<false, _>(fr, inp, &mut LogStore(log));
+    }
+}
+
+/// The per-pixel reference of pass 2: [`Kernel::pixel`] and the masking rules.
+pub(crate) fn reference_row(k: &Kernel, inp: RowIn<'_>, out: &mut RowOut<'_>) -> RowAcc {
+    let mut acc = RowAcc::default();
+    let [l, m, s, r, y] = inp.lmsry;
+    for i in 0..inp.mask.len() {
+        let o = k.pixel([l[i], m[i], s[i], r[i]], y[i]);
+        let keep = inp.mask[i] == 0;
+        for ch in 0..3 {
+            out.rgb[ch][i] = if keep { o.hdr[ch] } else { 0.0 };
+        }
+        let lum = if keep { o.lum } else { 0.0 };
+        out.lum[i] = lum;
+        out.post[i] = if keep { o.post } else { 0.0 };
+        let valid = (f32::MIN_POSITIVE..f32::INFINITY).contains(&lum);
+        out.log[i] = if valid {
+            fastmath::log10(lum)
+        } else {
+            f32::NEG_INFINITY
+        };
+        if valid {
+            acc.visible += 1;
+            acc.kappa_sum += f64::from(o.kappa);
+        }
+    }
+    acc
+}
+
+/// The per-pixel reference of pass 1.
+pub(crate) fn reference_log_row(k: &Kernel, inp: RowIn<'_>, log: &mut [f32]) {
+    let [l, m, s, r, y] = inp.lmsry;
+    for i in 0..inp.mask.len() {
+        let o = k.pixel_adapted([l[i], m[i], s[i], r[i]], y[i]);
+        let lum = if inp.mask[i] == 0 { o.lum } else { 0.0 };
+        log[i] = if (f32::MIN_POSITIVE..f32::INFINITY).contains(&lum) {
+            fastmath::log10(lum)
+        } else {
+            f32::NEG_INFINITY
+        };
+    }
+}
+
+/// Pass 2's kernel on one row with the instruction set `isa` (`Scalar`: the reference).
+pub(crate) fn full_row(
+    isa: Isa,
+    k: &Kernel,
+    fr: &Frame,
+    inp: RowIn<'_>,
+    out: &mut RowOut<'_>,
+) -> RowAcc {
+    match isa {
+        Isa::Scalar => reference_row(k, inp, out),
+        _ => full_row_simd(isa, fr, inp, out),
+    }
+}
+
+/// Pass 1's kernel on one row of samples with the instruction set `isa`.
+pub(crate) fn log_row(isa: Isa, k: &Kernel, fr: &Frame, inp: RowIn<'_>, log: &mut [f32]) {
+    match isa {
+        Isa::Scalar => reference_log_row(k, inp, log),
+        _ => log_row_simd(isa, fr, inp, log),
+    }
+}
+
+/// Gamut mapping of one linear display RGB pixel (docs/model.md, "Night colours"): the colour
+/// is moved toward the grey of its own luminance `Y = yw . c` (display luminance weights)
+/// just far enough that no channel is negative and, with `clip_high`, none above 1 (the
+/// 8-bit display's cube): `c' = Y + t (c - Y)` with the largest `t` in [0, 1] that fits. Hue
+/// (the direction from grey) and luminance are kept; a pixel with `Y >= 1` becomes white and
+/// one with `Y <= 0` black. NaN channels pass through (the encoder maps them to 0).
+#[inline(always)]
+pub fn gamut_map(c: [f32; 3], yw: [f32; 3], clip_high: bool) -> [f32; 3] {
+    let y = yw[0] * c[0] + yw[1] * c[1] + yw[2] * c[2];
+    let mn = c[0].min(c[1]).min(c[2]);
+    let mx = c[0].max(c[1]).max(c[2]);
+    // Lower side: Y + t (mn - Y) >= 0, i.e. t <= Y / (Y - mn) when mn < 0.
+    let d_lo = y - mn;
+    let t_lo = if mn < 0.0 {
+        y / if d_lo > 0.0 { d_lo } else { 1.0 }
+    } else {
+        1.0
+    };
+    // Upper side: Y + t (mx - Y) <= 1, i.e. t <= (1 - Y) / (mx - Y) when mx > 1.
+    let d_hi = mx - y;
+    let t_hi = if clip_high && mx > 1.0 {
+        (1.0 - y) / if d_hi > 0.0 { d_hi } else { 1.0 }
+    } else {
+        1.0
+    };
+    let t = if t_lo < t_hi { t_lo } else { t_hi };
+    let t = if t > 0.0 { t } else { 0.0 };
+    let t = if t < 1.0 { t } else { 1.0 };
+    // In-gamut colours (t = 1) pass through bit for bit.
+    let keep = t >= 1.0;
+    let m = |v: f32| if keep { v } else { y + t * (v - y) };
+    [m(c[0]), m(c[1]), m(c[2])]
+}
+
+/// The encoder's table index of a linear value, for the vector loops: the same number as
+/// [`super::encode::Encoder::index`] (clamp to [0, 1] with NaN to 0, square root, round to
+/// nearest with ties to even at 14 fractional bits) without the fixed-point conversion call.
+#[inline(always)]
+pub fn encode_index(v: f32) -> u32 {
+    let v = if v > 0.0 { v } else { 0.0 };
+    let v = if v < 1.0 { v } else { 1.0 };
+    fastmath::round_small(v.sqrt() * (1u32 << super::encode::LUT_BITS) as f32)
+}
+
+/// Per-frame constants of the final step.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct FinishK {
+    /// The mesopic compression factor.
+    pub(crate) dim: f32,
+    /// Display luminance weights of RGB (for the gamut mapping).
+    pub(crate) yw: [f32; 3],
+}
+
+/// One row of the final step's inputs.
+#[derive(Clone, Copy)]
+pub(crate) struct FinishIn<'a> {
+    pub(crate) gains: &'a [f32],
+    pub(crate) post: &'a [f32],
+    pub(crate) rgb: [&'a [f32]; 3],
+    pub(crate) mask: &'a [u8],
+}
+
+#[inline(always)]
+fn finish_pixel(k: &FinishK, inp: &FinishIn<'_>, x: usize, clip_high: bool) -> [f32; 3] {
+    let f = inp.gains[x] * inp.post[x] * k.dim;
+    gamut_map(
+        [inp.rgb[0][x] * f, inp.rgb[1][x] * f, inp.rgb[2][x] * f],
+        k.yw,
+        clip_high,
+    )
+}
+
+multiversion! {
+    /// `f_t = gain * post * dim * hdr`, gamut mapping, the saturation mask and the 8-bit
+    /// encoding of one row. `idx` is scratch of three times the row's length.
+    fn finish_rgb8_simd(k: &FinishK, inp: FinishIn<'_>, lut: &[u8; LUT_LEN], idx: &mut [u32], out: &mut [u8]) -> u64 {
+        let w = inp.mask.len();
+        let mut saturated = 0u32;
+        let (i0, rest) = idx.split_at_mut(w);
+        let (i1, i2) = rest.split_at_mut(w);
+        let i2 = &mut i2[..w];
+        let top = (LUT_LEN - 1) as u32;
+        // Blocks of N: the gamut mapping (two divisions a pixel) only runs on blocks with a
+        // pixel outside the cube; it leaves in-gamut pixels bit for bit unchanged, so the
+        // skip changes nothing.
+        let full = w - w % N;
+        for x0 in (0..full).step_by(N) {
+            let r = x0..x0 + N;
+            let (g, p) = (lanes(&inp.gains[r.clone()]), lanes(&inp.post[r.clone()]));
+            let rgb = [
+                lanes(&inp.rgb[0][r.clone()]),
+                lanes(&inp.rgb[1][r.clone()]),
+                lanes(&inp.rgb[2][r.clone()]),
+            ];
+            let mut c = [[0.0f32; N]; 3];
+            let mut outside = false;
+            for i in 0..N {
+                let f = g[i] * p[i] * k.dim;
+                for ch in 0..3 {
+                    let v = rgb[ch][i] * f;
+                    c[ch][i] = v;
+                    outside |= !(0.0..=1.0).contains(&v);
+                }
+            }
+            if outside {
+                for i in 0..N {
+                    let m = gamut_map([c[0][i], c[1][i], c[2][i]], k.yw, true);
+                    for ch in 0..3 {
+                        c[ch][i] = m[ch];
+                    }
+                }
+            }
+            let mask: &[u8; N] = inp.mask[r].try_into().expect("N lanes");
+            for i in 0..N {
+                let white = mask[i] != 0;
+                saturated = saturated.wrapping_add(u32::from(white));
+                i0[x0 + i] = if white { top } else { encode_index(c[0][i]) };
+                i1[x0 + i] = if white { top } else { encode_index(c[1][i]) };
+                i2[x0 + i] = if white { top } else { encode_index(c[2][i]) };
+            }
+        }
+        for x in full..w {
+            let c = finish_pixel(k, &inp, x, true);
+            let white = inp.mask[x] != 0;
+            saturated = saturated.wrapping_add(u32::from(white));
+            i0[x] = if white { top } else { encode_index(c[0]) };
+            i1[x] = if white { top } else { encode_index(c[1]) };
+            i2[x] = if white { top } else { encode_index(c[2]) };
+        }
+        for (x, px) in out[..3 * w].chunks_exact_mut(3).enumerate() {
+            px[0] = lut[(i0[x] as usize).min(LUT_LEN - 1)];
+            px[1] = lut[(i1[x] as usize).min(LUT_LEN - 1)];
+            px[2] = lut[(i2[x] as usize).min(LUT_LEN - 1)];
+        }
+        u64::from(saturated)
+    }
+}
+
+multiversion! {
+    /// The final step into linear display RGB (no encoding; the gamut mapping keeps only the
+    /// lower side: values above 1 are kept for HDR outputs). Saturated pixels are 1.
+    fn finish_linear_simd(k: &FinishK, inp: FinishIn<'_>, out: &mut [f32]) -> u64 {
+        let w = inp.mask.len();
+        let mut saturated = 0u32;
+        for (x, px) in out[..3 * w].chunks_exact_mut(3).enumerate() {
+            let c = finish_pixel(k, &inp, x, false);
+            let white = inp.mask[x] != 0;
+            saturated = saturated.wrapping_add(u32::from(white));
+            px[0] = if white { 1.0 } else { c[0] };
+            px[1] = if white { 1.0 } else { c[1] };
+            px[2] = if white { 1.0 } else { c[2] };
+        }
+        u64::from(saturated)
+    }
+}
+
+/// The final step into 8-bit RGB with `isa` (`Scalar`: per pixel through
+/// [`super::encode::Encoder::encode`]). Returns the row's saturated (white) pixels.
+pub(crate) fn finish_rgb8(
+    isa: Isa,
+    k: &FinishK,
+    inp: FinishIn<'_>,
+    enc: &super::encode::Encoder,
+    idx: &mut [u32],
+    out: &mut [u8],
+) -> u64 {
+    match isa {
+        Isa::Scalar => {
+            let mut saturated = 0;
+            for (x, px) in out[..3 * inp.mask.len()].chunks_exact_mut(3).enumerate() {
+                if inp.mask[x] != 0 {
+                    px.fill(255);
+                    saturated += 1;
+                    continue;
+                }
+                let c = finish_pixel(k, &inp, x, true);
+                for ch in 0..3 {
+                    px[ch] = enc.encode(c[ch]);
+                }
+            }
+            saturated
+        }
+        _ => finish_rgb8_simd(isa, k, inp, enc.table(), idx, out),
+    }
+}
+
+/// The final step into linear RGB with `isa`; returns the row's saturated pixels.
+pub(crate) fn finish_linear(isa: Isa, k: &FinishK, inp: FinishIn<'_>, out: &mut [f32]) -> u64 {
+    // The same lane code serves as the reference: it has no approximation in it.
+    finish_linear_simd(isa, k, inp, out)
+}
+
+multiversion! {
+    /// `dst[i] = src[i * step]` (pass 1's compact sample rows).
+    pub(crate) fn gather_every(src: &[f32], step: usize, dst: &mut [f32]) {
+        if step == 2 {
+            // The common case, written so that LLVM sees a stride-2 load (two vector loads and
+            // a shuffle).
+            for (d, pair) in dst.iter_mut().zip(src.chunks_exact(2)) {
+                *d = pair[0];
+            }
+            if src.len() % 2 == 1 {
+                if let (Some(d), Some(&v)) = (dst.get_mut(src.len() / 2), src.last()) {
+                    *d = v;
+                }
+            }
+        } else {
+            for (d, &v) in dst.iter_mut().zip(src.iter().step_by(step.max(1))) {
+                *d = v;
+            }
+        }
+    }
+}
