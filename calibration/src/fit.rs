@@ -196,14 +196,7 @@ pub fn luther_ives_residual(
             });
         }
     }
-    let mut sorted: Vec<f64> = patches.iter().map(|p| p.relative_error).collect();
-    sorted.sort_by(f64::total_cmp);
-    let n = sorted.len();
-    let median = if n % 2 == 1 {
-        sorted[n / 2]
-    } else {
-        0.5 * (sorted[n / 2 - 1] + sorted[n / 2])
-    };
+    let median = median_of(patches.iter().map(|p| p.relative_error));
     let worst = patches
         .iter()
         .max_by(|x, y| x.relative_error.total_cmp(&y.relative_error))
@@ -214,6 +207,58 @@ pub fn luther_ives_residual(
         worst: format!("{} under {}", worst.patch, worst.illuminant),
         patches,
     })
+}
+
+/// The median of some values (the mean of the middle two for an even count; 0 for none).
+fn median_of(values: impl Iterator<Item = f64>) -> f64 {
+    let mut sorted: Vec<f64> = values.collect();
+    sorted.sort_by(f64::total_cmp);
+    let n = sorted.len();
+    match n {
+        0 => 0.0,
+        _ if n % 2 == 1 => sorted[n / 2],
+        _ => 0.5 * (sorted[n / 2 - 1] + sorted[n / 2]),
+    }
+}
+
+/// The residual under one illuminant of a [`LutherIvesReport`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct IlluminantResidual {
+    /// The illuminant's name.
+    pub illuminant: String,
+    /// Median of `relative_error` over the patches under it.
+    pub median: f64,
+    /// Largest `relative_error` under it.
+    pub max: f64,
+}
+
+impl LutherIvesReport {
+    /// The residual per illuminant, in the order the illuminants were given: e.g. the D65
+    /// median is what an end-to-end test of a chart under D65 measures.
+    pub fn by_illuminant(&self) -> Vec<IlluminantResidual> {
+        let mut names: Vec<&str> = Vec::new();
+        for p in &self.patches {
+            if !names.contains(&p.illuminant.as_str()) {
+                names.push(&p.illuminant);
+            }
+        }
+        names
+            .into_iter()
+            .map(|name| {
+                let errors = || {
+                    self.patches
+                        .iter()
+                        .filter(move |p| p.illuminant == name)
+                        .map(|p| p.relative_error)
+                };
+                IlluminantResidual {
+                    illuminant: name.to_string(),
+                    median: median_of(errors()),
+                    max: errors().fold(0.0, f64::max),
+                }
+            })
+            .collect()
+    }
 }
 
 /// The absolute scale factor (model.md section 2): a patch of known luminance `known_cd_m2`
@@ -247,6 +292,39 @@ pub fn absolute_scale(
 mod tests {
     use super::*;
     use crate::linalg::matmul;
+
+    #[test]
+    fn residual_per_illuminant_splits_the_patches_and_medians_by_hand() {
+        let patch = |ill: &str, e: f64| PatchResidual {
+            illuminant: ill.to_string(),
+            patch: format!("p{e}"),
+            relative_error: e,
+            channel_errors: [0.0; 4],
+        };
+        // D65: 0.1, 0.3, 0.2 -> median 0.2, max 0.3; A: 0.5, 0.4 -> median 0.45, max 0.5.
+        let report = LutherIvesReport {
+            patches: vec![
+                patch("D65", 0.1),
+                patch("D65", 0.3),
+                patch("A", 0.5),
+                patch("D65", 0.2),
+                patch("A", 0.4),
+            ],
+            median: 0.3,
+            max: 0.5,
+            worst: String::new(),
+        };
+        let by = report.by_illuminant();
+        assert_eq!(by.len(), 2);
+        assert_eq!(
+            (by[0].illuminant.as_str(), by[0].median, by[0].max),
+            ("D65", 0.2, 0.3)
+        );
+        assert_eq!(
+            (by[1].illuminant.as_str(), by[1].median, by[1].max),
+            ("A", 0.45, 0.5)
+        );
+    }
     use crate::spectra::SAMPLES;
 
     fn eye() -> [Curve; 4] {

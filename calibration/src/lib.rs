@@ -25,7 +25,8 @@ pub mod spectra;
 
 pub use error::CalibrationError;
 pub use fit::{
-    absolute_scale, fit_display_matrix, fit_rgbp_to_lmsr, luther_ives_residual, LutherIvesReport,
+    absolute_scale, fit_display_matrix, fit_rgbp_to_lmsr, luther_ives_residual, IlluminantResidual,
+    LutherIvesReport,
 };
 pub use format::{
     Calibration, DisplayCalibration, PartialCalibration, PupilModel, Response, ResponseLut,

@@ -513,16 +513,9 @@ fn fused_merge_lmsr_equals_merge_then_matrix_and_parallel_equals_serial() {
         assert_eq!(rgbp2, rgbp, "bands change nothing, bit for bit");
         assert_eq!(mask2, mask);
         assert_eq!(mask3, mask);
-        for i in 0..w * h {
-            let v: [f32; 4] = std::array::from_fn(|c| rgbp.planes[c].data()[i]);
-            // Tolerance relative to the magnitude of the terms, since A mixes signs.
-            let size = v.iter().map(|x| x.abs()).sum::<f32>() * 0.05 + 1e-6;
-            for c in 0..4 {
-                let (a, b) = (lmsr.planes[c].data()[i], lmsr2.planes[c].data()[i]);
-                assert!((a - b).abs() <= 1e-5 * size, "{i} {c}: {a} {b}");
-            }
-            assert!((y.data()[i] - y2.data()[i]).abs() <= 1e-5 * size, "{i}");
-        }
+        // The fused pass runs the matrix in the order of `ColorTransform::apply`: same bits.
+        assert_eq!(lmsr2, lmsr, "threads {threads}");
+        assert_eq!(y2, y, "threads {threads}");
     }
 }
 
@@ -626,5 +619,118 @@ fn longer_exposures_outweigh_noisy_short_ones() {
             .unwrap();
         let got = out.planes[1].data()[0] as f64;
         assert!((got - v).abs() / v < 1e-5, "{isa}: {got} vs reference {v}");
+    }
+}
+
+/// CPU time of this thread so far, ns (`/proc/thread-self/schedstat`; wall time elsewhere).
+fn thread_cpu_ns(wall: std::time::Instant) -> f64 {
+    std::fs::read_to_string("/proc/thread-self/schedstat")
+        .ok()
+        .and_then(|s| s.split_whitespace().next()?.parse::<f64>().ok())
+        .unwrap_or_else(|| wall.elapsed().as_nanos() as f64)
+}
+
+/// The benchmark's bracket (`benches/radiance.rs`): 3 exposures of 1320x736, DN spread over
+/// the range, the longest clipping about 30%.
+fn speed_bracket(h: usize) -> ExposureWindow {
+    let w = 1320;
+    let mut win = ExposureWindow::new(w, h, 3).unwrap();
+    let mut s = 1u32;
+    for (k, t) in [0.001, 0.008, 0.064].into_iter().enumerate() {
+        let mut f = Rgbp::new(w, h);
+        for p in &mut f.planes {
+            for v in p.data_mut() {
+                s = s.wrapping_mul(1664525).wrapping_add(1013904223);
+                *v = ((s >> 16) as f32 * (k as f32 + 1.0) * 0.03).min(MAX12 as f32) as u16;
+            }
+        }
+        win.push(&f, meta(k as u64, t, 1.0)).unwrap();
+    }
+    win
+}
+
+/// Runs `frame` `n` times (after one warm-up): least and median wall time and, with one
+/// thread, this thread's mean CPU time per frame, ms (CPU time is read over all `n` frames:
+/// the kernel's counter advances in scheduler ticks, too coarse for one short frame).
+fn time_frames(
+    threads: usize,
+    pool: &rayon::ThreadPool,
+    n: usize,
+    frame: &mut (dyn FnMut() + Send),
+) -> String {
+    let wall = std::time::Instant::now();
+    // One thread runs on this thread (no rayon), so its CPU time is this thread's.
+    let mut run = || {
+        if threads == 1 {
+            frame()
+        } else {
+            pool.install(&mut *frame)
+        }
+    };
+    run();
+    let c0 = thread_cpu_ns(wall);
+    let mut times: Vec<f64> = (0..n)
+        .map(|_| {
+            let t0 = std::time::Instant::now();
+            run();
+            t0.elapsed().as_secs_f64() * 1e3
+        })
+        .collect();
+    let cpu = (thread_cpu_ns(wall) - c0) / n as f64 * 1e-6;
+    times.sort_by(f64::total_cmp);
+    let cpu = if threads == 1 {
+        format!(", mean thread CPU {cpu:.3} ms")
+    } else {
+        String::new()
+    };
+    format!(
+        "min {:.3} ms, median {:.3} ms (wall){cpu}",
+        times[0],
+        times[n / 2]
+    )
+}
+
+#[test]
+#[ignore = "timing; run with --release --ignored --nocapture (criterion: cargo bench --bench radiance)"]
+fn speed_on_a_1320x736_bracket() {
+    // The whole frame (60 frames), then a 64-row band that stays in L2 (400 frames): the
+    // first is what the pipeline sees, the second the kernel's arithmetic alone.
+    for (h, n) in [(736, 60), (64, 400)] {
+        speed_on(h, n);
+    }
+}
+
+fn speed_on(h: usize, n: usize) {
+    println!("1320x{h}:");
+    let win = speed_bracket(h);
+    let (w, h) = (win.width(), win.height());
+    let linear = Response::linear(MAX12).unwrap();
+    let lut = Response::from_fn(MAX12, |_, z| f32::from(z).powf(1.05)).unwrap();
+    let mut rgbp = Rgbp::new(w, h);
+    let mut lmsr = Rgbp::new(w, h);
+    let mut y = Plane::new(w, h);
+    let mut mask = Plane::new(w, h);
+    for threads in [1usize, 2] {
+        let pool = pool(threads);
+        let t = ColorTransform {
+            threads,
+            ..ColorTransform::new(Mat4::PAPER_A, 1.0).unwrap()
+        };
+        for isa in [Isa::detect(), Isa::Scalar] {
+            let m = HdrMerger::new(threads).unwrap().with_isa(isa).unwrap();
+            for (name, resp) in [("linear", &linear), ("lut", &lut)] {
+                let r = time_frames(threads, &pool, n, &mut || {
+                    m.merge_lmsr(&win, resp, &t, &mut lmsr, &mut y, &mut mask)
+                        .unwrap();
+                });
+                println!("merge+matrix fused {name} {isa} threads {threads}: {r}");
+            }
+        }
+        let m = HdrMerger::new(threads).unwrap();
+        let r = time_frames(threads, &pool, n, &mut || {
+            m.merge(&win, &linear, &mut rgbp, &mut mask).unwrap();
+            t.apply(&rgbp, &mut lmsr, &mut y).unwrap();
+        });
+        println!("merge then matrix linear threads {threads}: {r}");
     }
 }

@@ -3,13 +3,18 @@
 //!
 //! - `spectral`: A by Eq. 7 from a sensor CSV (R,G,B,P) against the eye (built-in, or an
 //!   L,M,S,R CSV of normalised curves), optionally M by Eq. 9 from a display CSV (R,G,B
-//!   emission); prints the Luther-Ives residual on the ColorChecker under D65, A, 4100 K.
+//!   emission); prints the Luther-Ives residual on the ColorChecker under D65, A, 4100 K, over
+//!   all three and per illuminant (the D65 median is what `tests/tests/spectral_chart.rs`
+//!   measures through the whole pipeline); `--json` prints the same figures as one JSON object
+//!   on stdout: `{"median", "max", "worst", "illuminants": [{"name", "median", "max"}],
+//!   "patches": [{"illuminant", "patch", "relative_error"}], "out"}` (fractions, not %).
 //! - `response`: Debevec & Malik from a bracket of raw mosaics, one LUT per channel class.
 //! - `scale`: the absolute scale from raw frames of a patch of known luminance.
 //!
 //! Raw stills are single-channel 16-bit PNG or TIFF, or PGM (P5), written `FILE@SECONDS`. The
 //! raw files carry no gain, so frames are taken at unit gain.
 
+use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use clap::{Args, Subcommand};
@@ -61,6 +66,9 @@ pub struct SpectralArgs {
     /// Output calibration TOML.
     #[arg(long, value_name = "C.toml")]
     pub out: PathBuf,
+    /// Also print the Luther-Ives residual as one JSON object on stdout.
+    #[arg(long)]
+    pub json: bool,
 }
 
 /// Arguments of `mesopic calibrate response`.
@@ -164,14 +172,41 @@ fn spectral(a: &SpectralArgs) -> Result<(), CmdError> {
         &reference_illuminants(),
     )
     .map_err(usage)?;
+    let by = report.by_illuminant();
+    let each: Vec<String> = by
+        .iter()
+        .map(|r| {
+            format!(
+                "{} median {:.2}%, max {:.2}%",
+                r.illuminant,
+                100.0 * r.median,
+                100.0 * r.max
+            )
+        })
+        .collect();
     eprintln!(
         "A fitted from {}; Luther-Ives residual over 24 ColorChecker patches x (D65, A, 4100 K): \
-         median {:.2}%, max {:.2}% ({})",
+         median {:.2}%, max {:.2}% ({}); per illuminant: {}",
         a.sensor.display(),
         100.0 * report.median,
         100.0 * report.max,
-        report.worst
+        report.worst,
+        each.join("; ")
     );
+    let json = a.json.then(|| {
+        serde_json::json!({
+            "median": report.median,
+            "max": report.max,
+            "worst": report.worst,
+            "illuminants": by.iter().map(|r| serde_json::json!({
+                "name": r.illuminant, "median": r.median, "max": r.max,
+            })).collect::<Vec<_>>(),
+            "patches": report.patches.iter().map(|p| serde_json::json!({
+                "illuminant": p.illuminant, "patch": p.patch, "relative_error": p.relative_error,
+            })).collect::<Vec<_>>(),
+            "out": a.out.display().to_string(),
+        })
+    });
     let mut text = cal.sensor.to_toml_section();
     if let Some(p) = &a.display {
         let origin = p.display().to_string();
@@ -184,7 +219,12 @@ fn spectral(a: &SpectralArgs) -> Result<(), CmdError> {
         text = format!("{text}\n{}", cal.display.to_toml_section());
         eprintln!("M fitted from {}", p.display());
     }
-    write_out(&a.out, &text)
+    write_out(&a.out, &text)?;
+    if let Some(j) = json {
+        // A closed stdout (`| head`) is the reader's choice, not an error of the fit.
+        let _ = writeln!(std::io::stdout(), "{j}");
+    }
+    Ok(())
 }
 
 /// A raw mosaic of a bracket, as the fits take it.
