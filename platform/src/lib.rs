@@ -11,14 +11,22 @@
 //!   light through the simulated sensor, scaled per frame, with noise, brackets and the
 //!   paper's scenarios.
 //!
-//! Camera backends (Aravis, V4L2, libcamera), GPIO and display sinks arrive with the
-//! live-backend issue and implement the same traits.
+//! - [`sink`]: the [`FrameSink`] trait the display and file sinks implement.
+//! - [`backends`]: the camera backends (Aravis, V4L2, libcamera; each behind its cargo
+//!   feature) and the pixel-format parsing they share (always built, tested on recorded
+//!   buffers); [`gpio`]: strobe outputs and debounced buttons; [`exposure_control`]: the
+//!   auto-bracket controller.
 
+pub mod backends;
+pub mod exposure_control;
+pub mod gpio;
 pub mod recording;
+pub mod sink;
 pub mod source;
 pub mod virtual_camera;
 
 pub use mesopic_pipeline::{FrameMeta, MosaicView};
+pub use sink::FrameSink;
 pub use source::{
     BracketEntry, BracketSchedule, Error, ErrorKind, ErrorType, FrameFormat, FrameInfo,
     FrameSource, RawFrameBuf, SourceError, StreamStats, MAX_BRACKET,

@@ -338,6 +338,16 @@ pub struct StreamStats {
     pub incomplete: u64,
     /// Sequence number of the last frame delivered, if any.
     pub last_sequence: Option<u64>,
+    /// Network cameras: buffers the transport filled, whole or not (Aravis' "completed").
+    pub transport_completed: u64,
+    /// Network cameras: buffers the transport gave up on (missing packets, wrong size, timeout).
+    pub transport_failed: u64,
+    /// Network cameras: frames that found no free buffer in the pool (the caller fell behind).
+    pub transport_underruns: u64,
+    /// Network cameras: stream packets that never arrived (after any resend requests).
+    pub missing_packets: u64,
+    /// Network cameras: stream packets the camera resent on request.
+    pub resent_packets: u64,
 }
 
 impl StreamStats {
@@ -384,6 +394,17 @@ pub trait FrameSource: ErrorType {
 
     /// Counters since the stream started.
     fn stats(&self) -> StreamStats;
+
+    /// Tries once to reopen the device after [`ErrorKind::DeviceLost`], keeping its format and
+    /// bracket. `Ok(true)`: the stream goes on from the next [`FrameSource::next_frame`];
+    /// `Ok(false)`: this source cannot reconnect (the default: files and the virtual camera
+    /// never lose a device), so a lost device ends the stream; an error: still gone, the
+    /// caller waits (backoff) and tries again, unless the error's kind is neither
+    /// [`ErrorKind::DeviceLost`] nor [`ErrorKind::Timeout`] (e.g. the camera came back with
+    /// another format), which is final.
+    fn reconnect(&mut self) -> Result<bool, Self::Error> {
+        Ok(false)
+    }
 }
 
 #[cfg(test)]
