@@ -28,3 +28,11 @@ impl std::fmt::Display for CmdError {
 }
 
 impl std::error::Error for CmdError {}
+
+/// Generic platform code (e.g. a [`mesopic_platform::FrameSink`]) reads a kind: a command's
+/// error is neither a timeout nor a lost device, so it is `Other`.
+impl mesopic_platform::Error for CmdError {
+    fn kind(&self) -> mesopic_platform::ErrorKind {
+        mesopic_platform::ErrorKind::Other
+    }
+}

@@ -6,16 +6,25 @@ use clap::{Parser, Subcommand};
 
 mod error;
 mod io;
+mod live;
 mod setup;
 mod sinks;
 
+/// Counts every allocation, so `mesopic bench` can report allocations per frame (the count
+/// is two relaxed atomic adds per allocation: nothing measurable elsewhere).
+#[global_allocator]
+static ALLOCATOR: mesopic_pipeline::alloc_count::CountingAllocator =
+    mesopic_pipeline::alloc_count::CountingAllocator;
+
 mod cmd {
     pub mod adaptation;
+    pub mod bench;
     pub mod calibrate;
     pub mod demosaic;
     pub mod inspect;
     pub mod plot;
     pub mod process;
+    pub mod record;
     pub mod run;
     pub mod simulate;
     pub mod still;
@@ -53,10 +62,14 @@ enum Command {
     Simulate(cmd::simulate::SimulateArgs),
     /// What a clip holds: frames, size, duration, exposures, drops, channels.
     Inspect(cmd::inspect::InspectArgs),
-    /// Run a clip through the pipeline into PNG frames or a Y4M stream.
+    /// Run a clip through the pipeline into PNG frames, a Y4M stream or an MCAP clip.
     Process(cmd::process::ProcessArgs),
     /// The live loop: a source (virtual camera, clip) through the pipeline to a display sink.
     Run(cmd::run::RunArgs),
+    /// Raw frames from a source into an MCAP clip (plus telemetry), no processing.
+    Record(cmd::record::RecordArgs),
+    /// Time the whole per-frame path on generated frames: per stage, allocations, memory.
+    Bench(cmd::bench::BenchArgs),
 }
 
 fn main() -> ExitCode {
@@ -71,6 +84,8 @@ fn main() -> ExitCode {
         Command::Inspect(a) => cmd::inspect::run(a),
         Command::Process(a) => cmd::process::run(a),
         Command::Run(a) => cmd::run::run(a),
+        Command::Record(a) => cmd::record::run(a),
+        Command::Bench(a) => cmd::bench::run(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

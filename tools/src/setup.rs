@@ -22,8 +22,12 @@ use mesopic_pipeline::pipeline::{
     FrameReport, Pipeline, PipelineSettings, SensorParams, StartState,
 };
 use mesopic_pipeline::radiance::{Response, MAX_EXPOSURES};
-use mesopic_pipeline::render::{DisplayParams, Mode, Pupil, RenderSettings, Transfer};
+use mesopic_pipeline::render::{
+    DisplayParams, MesopicCompression, Mode, Pupil, RenderSettings, Transfer,
+};
 use mesopic_pipeline::FrameMeta;
+use mesopic_platform::recording::schema::MAX_STAGES;
+use mesopic_platform::recording::Telemetry;
 use mesopic_platform::{FrameFormat, FrameInfo, RawFrameBuf};
 
 use crate::cmd::adaptation::parse_field;
@@ -91,14 +95,30 @@ pub enum FrameOrigin {
 }
 
 impl FrameOrigin {
-    /// The origin a clip's metadata states (`generator = mesopic simulate`).
+    /// The origin a clip's metadata states (`generator = mesopic simulate`, or `sensor =
+    /// simulated` in clips of the virtual camera made by `mesopic record`, `run --record` and
+    /// `process --out OUT.mcap`).
     pub fn of_clip(metadata: &std::collections::BTreeMap<String, String>) -> FrameOrigin {
-        match metadata.get("generator").map(|g| g.trim()) {
-            Some("mesopic simulate") => FrameOrigin::SimulatedSensor,
-            _ => FrameOrigin::Camera,
+        let simulated = metadata.get("generator").map(|g| g.trim()) == Some("mesopic simulate")
+            || metadata.get("sensor").map(|g| g.trim()) == Some(SIMULATED_SENSOR);
+        if simulated {
+            FrameOrigin::SimulatedSensor
+        } else {
+            FrameOrigin::Camera
+        }
+    }
+
+    /// The `sensor` metadata value of a clip of this origin (none for a camera).
+    pub fn metadata_value(self) -> Option<&'static str> {
+        match self {
+            FrameOrigin::SimulatedSensor => Some(SIMULATED_SENSOR),
+            FrameOrigin::Camera => None,
         }
     }
 }
+
+/// The `sensor` metadata value of clips whose frames come from the virtual camera.
+pub const SIMULATED_SENSOR: &str = "simulated";
 
 /// The calibration of `--calibration`, or the default for frames of `origin`.
 pub fn load_calibration(path: Option<&Path>, origin: FrameOrigin) -> Result<Calibration, CmdError> {
@@ -189,6 +209,9 @@ pub struct EngineSpec {
     /// Put the photopic rendering on the left of the model's.
     pub side_by_side: bool,
     pub threads: usize,
+    /// The paper's "compress mesopic and scotopic values as in Kirk et al." step
+    /// (`--mesopic-compression`; off by default).
+    pub mesopic_compression: MesopicCompression,
 }
 
 /// Streams raw frames through the pipeline into one RGB8 buffer ([`Engine::output`]), made
@@ -322,8 +345,12 @@ impl Engine {
             render: RenderSettings {
                 mode,
                 pupil: pupil(&self.spec.calibration),
+                mesopic_compression: self.spec.mesopic_compression,
                 ..RenderSettings::default()
             },
+            // The per-stage times of the telemetry (`run --record`, `process --out OUT.mcap`):
+            // a few clock reads per frame, never feeding back into the output.
+            measure_stages: true,
             ..PipelineSettings::default()
         };
         Pipeline::new(
@@ -342,6 +369,10 @@ impl Engine {
         if self.model.is_some() {
             self.rebuilds += 1;
         }
+        // The old pipelines go first: building the new ones beside them would hold two
+        // frames' worth of buffers at once (the peak resident memory of `run`, docs/perf.md).
+        self.model = None;
+        self.photopic = None;
         self.model = Some(self.build(self.spec.mode, exposures)?);
         if self.spec.side_by_side {
             self.photopic = Some(self.build(Mode::Photopic, exposures)?);
@@ -429,6 +460,40 @@ impl Engine {
     }
 }
 
+/// One frame's telemetry message: the viewer's state and goal, saturated pixels, the frames
+/// dropped so far, the pipeline's stage times and `extra` stages (name, ms) of the caller's
+/// own (e.g. the sink). Stages beyond the message's capacity are left out.
+pub fn telemetry(
+    info: &FrameInfo,
+    report: &FrameReport,
+    dropped: u64,
+    extra: &[(&'static str, f64)],
+) -> Telemetry {
+    let t = &report.timings;
+    let mut m = Telemetry {
+        timestamp_ns: info.meta.timestamp_ns,
+        sequence: info.meta.sequence,
+        l_cones: report.state.cones,
+        l_rods: report.state.rods,
+        goal_cones: report.goal.cones,
+        goal_rods: report.goal.rods,
+        saturated_pixels: report.saturated_pixels,
+        dropped,
+        ..Telemetry::default()
+    };
+    let stages = [
+        ("demosaic", t.demosaic_us * 1e-3),
+        ("merge", t.merge_us * 1e-3),
+        ("adapt", t.adapt_us * 1e-3),
+        ("render", t.render_us * 1e-3),
+    ];
+    for (name, ms) in stages.iter().chain(extra).take(MAX_STAGES) {
+        m.stages[m.n_stages] = (name, *ms);
+        m.n_stages += 1;
+    }
+    m
+}
+
 /// A progress line on a terminal (frames, fps, time left), refreshed at most 5 times a
 /// second; nothing when stderr is not a terminal (the caller prints one summary line).
 pub struct Progress {
@@ -489,6 +554,70 @@ impl Progress {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn telemetry_carries_the_report_and_the_stage_times_in_ms() {
+        use mesopic_pipeline::pipeline::StageTimings;
+        let info = FrameInfo {
+            meta: FrameMeta {
+                sequence: 7,
+                timestamp_ns: 1_500,
+                exposure_s: 0.01,
+                analogue_gain: 1.0,
+            },
+            bracket_index: 0,
+            bracket_count: 1,
+        };
+        let report = FrameReport {
+            sequence: 7,
+            exposures: 1,
+            state: Thresholds {
+                cones: 2.0,
+                rods: 3.0,
+            },
+            goal: Thresholds {
+                cones: 4.0,
+                rods: 5.0,
+            },
+            saturated_pixels: 11,
+            visible_pixels: 0,
+            kappa_mean: 0.0,
+            adaptation: Default::default(),
+            timings: StageTimings {
+                demosaic_us: 1500.0,
+                merge_us: 250.0,
+                ..Default::default()
+            },
+        };
+        let t = telemetry(&info, &report, 4, &[("sink", 0.5)]);
+        assert_eq!((t.sequence, t.timestamp_ns, t.dropped), (7, 1_500, 4));
+        assert_eq!(
+            (t.l_cones, t.l_rods, t.goal_cones, t.goal_rods),
+            (2.0, 3.0, 4.0, 5.0)
+        );
+        assert_eq!(t.saturated_pixels, 11);
+        assert_eq!(t.n_stages, 5);
+        assert_eq!(t.stages[0], ("demosaic", 1.5));
+        assert_eq!(t.stages[1], ("merge", 0.25));
+        assert_eq!(t.stages[4], ("sink", 0.5));
+    }
+
+    #[test]
+    fn clips_of_the_virtual_camera_get_its_calibration() {
+        let mut m = std::collections::BTreeMap::new();
+        assert_eq!(FrameOrigin::of_clip(&m), FrameOrigin::Camera);
+        m.insert("generator".to_string(), "mesopic record".to_string());
+        assert_eq!(FrameOrigin::of_clip(&m), FrameOrigin::Camera);
+        m.insert("sensor".to_string(), SIMULATED_SENSOR.to_string());
+        assert_eq!(FrameOrigin::of_clip(&m), FrameOrigin::SimulatedSensor);
+        assert_eq!(
+            FrameOrigin::SimulatedSensor.metadata_value(),
+            Some(SIMULATED_SENSOR)
+        );
+        let mut m = std::collections::BTreeMap::new();
+        m.insert("generator".to_string(), "mesopic simulate".to_string());
+        assert_eq!(FrameOrigin::of_clip(&m), FrameOrigin::SimulatedSensor);
+    }
 
     #[test]
     fn state_needs_two_positive_finite_thresholds() {

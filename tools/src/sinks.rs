@@ -1,5 +1,7 @@
 //! Where rendered frames go: a folder of PNG frames (`DIR/frame_000000.png`, ...), a Y4M stream
-//! (a file or stdout, to pipe into ffmpeg, gstreamer or mpv), or nowhere. Every sink is fed
+//! (a file or stdout, to pipe into ffmpeg, gstreamer or mpv), the Linux framebuffer ([`fb`]:
+//! `fb:/dev/fbN`, or a file standing in for it), an MCAP clip ([`McapRecorder`]: raw frames
+//! always, processed frames and telemetry optional), or nowhere. Every sink is fed
 //! from the caller's interleaved RGB8 buffer; its own buffers (the Y4M planes; the PNG file
 //! name, filtered rows, compressor and compressed bytes) are made when it is created, so
 //! writing a frame allocates nothing.
@@ -13,7 +15,14 @@ use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 
+use mesopic_platform::recording::{
+    ClipWriter, FlushPolicy, RecordingOptions, SyncPolicy, Telemetry,
+};
+use mesopic_platform::{FrameFormat, FrameInfo, RawFrameBuf};
+
 use crate::error::CmdError;
+
+pub mod fb;
 
 /// Where `--display` / `--out` sends frames.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -24,12 +33,16 @@ pub enum SinkSpec {
     Y4mFile(PathBuf),
     /// A folder of PNG frames.
     PngDir(PathBuf),
+    /// The Linux framebuffer, or a file standing in for it.
+    Fb(fb::FbSpec),
+    /// An MCAP clip: processed frames and telemetry, with the raw frames (`process --out`).
+    Mcap(PathBuf),
     /// Frames are rendered and dropped (for benchmarks and status lines).
     None,
 }
 
 impl SinkSpec {
-    /// Parses `run --display y4m:-|y4m:FILE|png:DIR|none`.
+    /// Parses `run --display y4m:-|y4m:FILE|png:DIR|fb:/dev/fbN|fb:FILE?format=FMT&size=WxH|none`.
     pub fn parse_display(text: &str) -> Result<SinkSpec, CmdError> {
         let t = text.trim();
         if t == "none" {
@@ -48,17 +61,17 @@ impl SinkSpec {
             ))),
             ("y4m", f) => Ok(SinkSpec::Y4mFile(PathBuf::from(f))),
             ("png", d) => Ok(SinkSpec::PngDir(PathBuf::from(d))),
-            ("fb", _) => Err(CmdError::Usage(format!(
-                "--display {text:?}: the framebuffer sink is not built in this binary yet"
-            ))),
+            ("fb", f) => fb::FbSpec::parse(f)
+                .map(SinkSpec::Fb)
+                .map_err(|e| CmdError::Usage(format!("--display {text:?}: {e}"))),
             _ => Err(CmdError::Usage(format!(
-                "--display {text:?}: expected y4m:-, y4m:FILE, png:DIR or none"
+                "--display {text:?}: expected y4m:-, y4m:FILE, png:DIR, fb:/dev/fbN or none"
             ))),
         }
     }
 
-    /// Parses `process --out DIR/|OUT.y4m|-`: a name ending in `.y4m` (or `-`) is a Y4M
-    /// stream; a name ending in `/`, an existing folder or a name without an extension is a
+    /// Parses `process --out DIR/|OUT.y4m|OUT.mcap|-`: a name ending in `.y4m` (or `-`) is a
+    /// Y4M stream, `.mcap` a clip of processed frames and telemetry; a name ending in `/`, an existing folder or a name without an extension is a
     /// PNG folder.
     pub fn parse_out(path: &Path) -> Result<SinkSpec, CmdError> {
         let text = path.to_string_lossy();
@@ -74,12 +87,9 @@ impl SinkSpec {
         }
         match ext.as_deref() {
             Some("y4m") => Ok(SinkSpec::Y4mFile(path.to_path_buf())),
-            Some("mcap") => Err(CmdError::Usage(format!(
-                "--out {text}: MCAP output of processed frames is not built yet; use DIR/ or \
-                 OUT.y4m"
-            ))),
+            Some("mcap") => Ok(SinkSpec::Mcap(path.to_path_buf())),
             _ => Err(CmdError::Usage(format!(
-                "--out {text}: expected a folder (DIR/) for PNG frames or OUT.y4m"
+                "--out {text}: expected a folder (DIR/) for PNG frames, OUT.y4m or OUT.mcap"
             ))),
         }
     }
@@ -171,15 +181,13 @@ pub fn ycbcr(r: u8, g: u8, b: u8) -> (u8, u8, u8) {
     (clamp(y), clamp(cb), clamp(cr))
 }
 
-/// A sink of RGB8 frames of one size.
-pub trait Sink {
-    /// Writes one frame (interleaved RGB8, the size the sink was made for).
-    fn write(&mut self, rgb: &[u8]) -> Result<(), CmdError>;
-    /// Flushes and closes; call once after the last frame.
-    fn finish(&mut self) -> Result<(), CmdError>;
-    /// Frames written.
-    fn frames(&self) -> u64;
-}
+use mesopic_platform::ErrorType;
+/// A sink of RGB8 frames of one size: the platform's [`FrameSink`] trait, with the commands'
+/// error ([`CmdError`] implements the platform's `Error`).
+pub use mesopic_platform::FrameSink as Sink;
+
+/// Every sink of the commands fails with a [`CmdError`].
+pub type DynSink = Box<dyn Sink<Error = CmdError>>;
 
 /// Opens the sink of `spec` for `width x height` frames at `fps` (Y4M only).
 pub fn open(
@@ -188,7 +196,7 @@ pub fn open(
     height: usize,
     fps: f64,
     chroma: Chroma,
-) -> Result<Box<dyn Sink>, CmdError> {
+) -> Result<DynSink, CmdError> {
     Ok(match spec {
         SinkSpec::Y4mStdout => Box::new(Y4mSink::new(
             Box::new(std::io::stdout().lock()),
@@ -211,7 +219,10 @@ pub fn open(
             )?)
         }
         SinkSpec::PngDir(d) => Box::new(PngDirSink::new(d, width, height)?),
-        SinkSpec::None => Box::new(NullSink { frames: 0 }),
+        SinkSpec::Fb(spec) => Box::new(fb::FbSink::open(spec, width, height)?),
+        // The clip is written by an `McapRecorder` next to the sink (it needs the raw frames
+        // and telemetry too); as a display it is no sink.
+        SinkSpec::Mcap(_) | SinkSpec::None => Box::new(NullSink { frames: 0 }),
     })
 }
 
@@ -279,6 +290,10 @@ fn chroma_size(chroma: Chroma, width: usize, height: usize) -> (usize, usize) {
         Chroma::C444 => (width, height),
         Chroma::C420Jpeg => (width.div_ceil(2), height.div_ceil(2)),
     }
+}
+
+impl ErrorType for Y4mSink {
+    type Error = CmdError;
 }
 
 impl Sink for Y4mSink {
@@ -467,6 +482,10 @@ impl PngDirSink {
     }
 }
 
+impl ErrorType for PngDirSink {
+    type Error = CmdError;
+}
+
 impl Sink for PngDirSink {
     fn write(&mut self, rgb: &[u8]) -> Result<(), CmdError> {
         check_len(rgb, self.width, self.height)?;
@@ -505,6 +524,10 @@ pub struct NullSink {
     frames: u64,
 }
 
+impl ErrorType for NullSink {
+    type Error = CmdError;
+}
+
 impl Sink for NullSink {
     fn write(&mut self, _rgb: &[u8]) -> Result<(), CmdError> {
         self.frames += 1;
@@ -515,6 +538,104 @@ impl Sink for NullSink {
     }
     fn frames(&self) -> u64 {
         self.frames
+    }
+}
+
+/// A recording's chunk is closed once its first frame is this old, whatever the frame rate: a
+/// killed recorder loses at most about this much of the stream (docs/robustness.md).
+const RECORD_CHUNK_AGE: std::time::Duration = std::time::Duration::from_secs(1);
+/// Closed chunks are synced to the disk at most this often: a power loss loses at most about
+/// this plus one chunk, and a field recorder's card sees one sync a second, not one per frame.
+const RECORD_SYNC: std::time::Duration = std::time::Duration::from_secs(1);
+
+/// The MCAP recorder sink: a [`ClipWriter`] with the raw channel always and the processed and
+/// telemetry channels when asked for; its message buffers are reserved when it is created, so
+/// recording a frame allocates nothing.
+pub struct McapRecorder {
+    writer: Option<ClipWriter>,
+    path: PathBuf,
+    processed: bool,
+    telemetry: bool,
+}
+
+impl McapRecorder {
+    /// Creates `path` for raw frames of `format`; `processed` adds the `foxglove.RawImage`
+    /// channel of that size, `telemetry` the telemetry channel; `metadata` goes into the
+    /// clip's `mesopic.clip` record.
+    pub fn create(
+        path: &Path,
+        format: FrameFormat,
+        processed: Option<(usize, usize)>,
+        telemetry: bool,
+        metadata: std::collections::BTreeMap<String, String>,
+    ) -> Result<McapRecorder, CmdError> {
+        let options = RecordingOptions {
+            processed,
+            telemetry,
+            metadata,
+            ..RecordingOptions::default()
+        };
+        let policy = FlushPolicy {
+            every_frames: options.flush_every_frames,
+            every: Some(RECORD_CHUNK_AGE),
+            sync: SyncPolicy::AtMostEvery(RECORD_SYNC),
+        };
+        let writer =
+            ClipWriter::create_with_policy(path, format, &options, policy).map_err(|e| {
+                if e.is_bad_input() {
+                    CmdError::Usage(e.to_string())
+                } else {
+                    CmdError::Runtime(e.to_string())
+                }
+            })?;
+        Ok(McapRecorder {
+            writer: Some(writer),
+            path: path.to_path_buf(),
+            processed: processed.is_some(),
+            telemetry,
+        })
+    }
+
+    fn writer(&mut self) -> Result<&mut ClipWriter, CmdError> {
+        let path = &self.path;
+        self.writer
+            .as_mut()
+            .ok_or_else(|| CmdError::Runtime(format!("{}: already finished", path.display())))
+    }
+
+    /// Appends a raw frame.
+    pub fn raw(&mut self, buf: &RawFrameBuf, info: &FrameInfo) -> Result<(), CmdError> {
+        self.writer()?
+            .write_raw(buf, info)
+            .map_err(|e| CmdError::Runtime(e.to_string()))
+    }
+
+    /// Appends a processed frame (if the clip has the channel).
+    pub fn processed(&mut self, rgb: &[u8], timestamp_ns: u64) -> Result<(), CmdError> {
+        if !self.processed {
+            return Ok(());
+        }
+        self.writer()?
+            .write_processed(rgb, timestamp_ns)
+            .map_err(|e| CmdError::Runtime(e.to_string()))
+    }
+
+    /// Appends a telemetry message (if the clip has the channel).
+    pub fn telemetry(&mut self, t: &Telemetry) -> Result<(), CmdError> {
+        if !self.telemetry {
+            return Ok(());
+        }
+        self.writer()?
+            .write_telemetry(t)
+            .map_err(|e| CmdError::Runtime(e.to_string()))
+    }
+
+    /// Writes the summary and closes the file; returns the raw frame count.
+    pub fn finish(&mut self) -> Result<u64, CmdError> {
+        match self.writer.take() {
+            Some(w) => w.finish().map_err(|e| CmdError::Runtime(e.to_string())),
+            None => Ok(0),
+        }
     }
 }
 
@@ -624,7 +745,14 @@ mod tests {
             SinkSpec::PngDir("out/x".into())
         );
         assert_eq!(SinkSpec::parse_display("none").unwrap(), SinkSpec::None);
-        for bad in ["png:", "y4m", "jpeg:x", "fb:/dev/fb0"] {
+        assert_eq!(
+            SinkSpec::parse_display("fb:/dev/fb0").unwrap(),
+            SinkSpec::Fb(fb::FbSpec {
+                path: "/dev/fb0".into(),
+                file: None
+            })
+        );
+        for bad in ["png:", "y4m", "jpeg:x", "fb:", "fb:x?format=rgb"] {
             assert_eq!(
                 SinkSpec::parse_display(bad).unwrap_err().exit_code(),
                 2,
@@ -639,7 +767,10 @@ mod tests {
             SinkSpec::parse_out(Path::new("frames/")).unwrap(),
             SinkSpec::PngDir("frames/".into())
         );
-        assert!(SinkSpec::parse_out(Path::new("x.mcap")).is_err());
+        assert_eq!(
+            SinkSpec::parse_out(Path::new("x.mcap")).unwrap(),
+            SinkSpec::Mcap("x.mcap".into())
+        );
         assert!(SinkSpec::parse_out(Path::new("x.txt")).is_err());
     }
 }

@@ -1,5 +1,7 @@
 //! `mesopic process`: a recorded clip through the pipeline, frame by frame over the clip's own
-//! timestamps, into a folder of PNG frames or a Y4M stream (cli.md).
+//! timestamps, into a folder of PNG frames, a Y4M stream, or an MCAP clip (cli.md): processed
+//! frames (`foxglove.RawImage`) and per-frame telemetry (the viewer's state and goal, saturated
+//! pixels, stage times, drops) with the raw frames copied through and the clip's metadata kept.
 //!
 //! The clip is read twice: a header-only pass ([`recording::inspect`], no pixels decoded)
 //! gives the frame count (for the progress line), the bracket length and the nominal frame
@@ -16,7 +18,7 @@ use mesopic_platform::RawFrameBuf;
 
 use crate::error::CmdError;
 use crate::setup::{self, Engine, EngineSpec, Progress};
-use crate::sinks::{self, Chroma, SinkSpec};
+use crate::sinks::{self, Chroma, McapRecorder, SinkSpec};
 
 /// Frame rate assumed for a clip of one frame with no `fps` in its metadata: the virtual
 /// camera's default rate.
@@ -34,8 +36,8 @@ pub struct ProcessArgs {
     #[arg(value_name = "CLIP.mcap")]
     pub clip: PathBuf,
     /// DIR/ for PNG frames (DIR/frame_000000.png, ...), OUT.y4m for a Y4M stream, - for Y4M
-    /// on stdout.
-    #[arg(long, value_name = "DIR/|OUT.y4m")]
+    /// on stdout, OUT.mcap for a clip of processed frames and telemetry (raw frames copied).
+    #[arg(long, value_name = "DIR/|OUT.y4m|OUT.mcap")]
     pub out: PathBuf,
     /// Calibration TOML (default: the simulated sensor's for clips made by `mesopic simulate`,
     /// else the shipped Kodak TRUESENSE + Apple display pair).
@@ -44,6 +46,15 @@ pub struct ProcessArgs {
     /// full: cones and rods (the model); photopic: cones only; scotopic: rods only.
     #[arg(long, default_value = "full", value_name = "MODE")]
     pub mode: String,
+    /// The paper's "compress mesopic and scotopic values as done in Kirk et al." (section
+    /// 6.1): off (the default), dim (the image dims by 0.25 decade per decade of adaptation
+    /// below 3 cd/m^2), or dim:PHOTOPIC_CD:EXPONENT.
+    #[arg(
+        long,
+        default_value = "off",
+        value_name = "off|dim[:PHOTOPIC_CD:EXPONENT]"
+    )]
+    pub mesopic_compression: mesopic_pipeline::render::MesopicCompression,
     /// The viewer at the first frame: adapted-to:CD[:R] (a uniform field), state:CONES,RODS
     /// (thresholds), or goal (adapted to the first frame).
     #[arg(
@@ -140,24 +151,55 @@ pub fn run(args: &ProcessArgs) -> Result<(), CmdError> {
         time_scale,
         side_by_side: args.side_by_side,
         threads,
+        mesopic_compression: args.mesopic_compression,
     };
     let name = args.clip.display().to_string();
     let mut engine =
         Engine::new(spec, format).map_err(|e| CmdError::Usage(format!("{name}: {e}")))?;
     let mut sink = sinks::open(&out, engine.out_width(), engine.out_height(), fps, chroma)?;
+    let mut recorder = match &out {
+        SinkSpec::Mcap(path) => {
+            if path == &args.clip {
+                return Err(CmdError::Usage(format!(
+                    "--out {}: the same file as the clip",
+                    path.display()
+                )));
+            }
+            let mut meta = reader.metadata().clone();
+            meta.insert("processed_from".to_string(), name.clone());
+            if let Some(v) = origin.metadata_value() {
+                meta.insert("sensor".to_string(), v.to_string());
+            }
+            let size = (engine.out_width(), engine.out_height());
+            Some(McapRecorder::create(path, format, Some(size), true, meta)?)
+        }
+        _ => None,
+    };
     let mut progress = Progress::new();
     let total = pre.frames;
     let mut done = 0u64;
     while let Some(info) = reader.next_raw(&mut buf).map_err(clip_error)? {
-        engine.process(&buf, &info).map_err(|e| match e {
+        let t0 = std::time::Instant::now();
+        let frame = engine.process(&buf, &info).map_err(|e| match e {
             CmdError::Usage(m) => CmdError::Usage(format!("{name}: {m}")),
             CmdError::Runtime(m) => CmdError::Runtime(format!("{name}: {m}")),
         })?;
         sink.write(engine.output())?;
+        if let Some(rec) = recorder.as_mut() {
+            let process_ms = t0.elapsed().as_secs_f64() * 1e3;
+            let dropped = mesopic_platform::FrameSource::stats(&reader).dropped;
+            rec.raw(&buf, &info)?;
+            rec.processed(engine.output(), info.meta.timestamp_ns)?;
+            let t = setup::telemetry(&info, &frame, dropped, &[("process", process_ms)]);
+            rec.telemetry(&t)?;
+        }
         done += 1;
         progress.update(done, total.max(done));
     }
     sink.finish()?;
+    if let Some(rec) = recorder.as_mut() {
+        rec.finish()?;
+    }
     let report = reader.report();
     if let Some(why) = &report.truncated {
         eprintln!(

@@ -6,7 +6,7 @@ use clap::Args;
 use mesopic_platform::recording::{ClipWriter, RecordingOptions, SceneTruth};
 use mesopic_platform::virtual_camera::scenario::{Illuminant, Scenario};
 use mesopic_platform::virtual_camera::{
-    CameraMotion, ExposureMode, VirtualCamera, VirtualCameraConfig,
+    CameraMotion, ExposureMode, VirtualCamera, VirtualCameraConfig, MIN_EXPOSURE_S,
 };
 use mesopic_platform::{BracketEntry, BracketSchedule, FrameInfo, FrameSource, RawFrameBuf};
 use std::collections::BTreeMap;
@@ -51,9 +51,10 @@ pub struct SimulateArgs {
     /// Sensor size, multiples of 4.
     #[arg(long, value_name = "WxH", default_value = "1320x736")]
     pub size: String,
-    /// Exposure times in seconds, cycled one per frame (e.g. 0.001,0.008,0.064), or auto (a
-    /// bracket that follows the scene's known luminance).
-    #[arg(long, value_name = "E1,E2,..|auto", default_value = "auto")]
+    /// Exposure times in seconds, cycled one per frame (e.g. 0.001,0.008,0.064); auto (the
+    /// auto-bracket controller, from the frames' statistics; with --gain, the oracle); or
+    /// oracle (a bracket that follows the scene's known luminance).
+    #[arg(long, value_name = "E1,E2,..|auto|oracle", default_value = "auto")]
     pub bracket: String,
     /// Analogue gain of every exposure (default: 1, or what auto chooses).
     #[arg(long, value_name = "G", allow_hyphen_values = true)]
@@ -124,12 +125,17 @@ pub fn parse_size(text: &str) -> Result<(usize, usize), CmdError> {
     let (w, h) = text.trim().split_once(['x', 'X']).ok_or_else(bad)?;
     let w = w.trim().parse::<usize>().map_err(|_| bad())?;
     let h = h.trim().parse::<usize>().map_err(|_| bad())?;
+    if w == 0 || h == 0 || w % 4 != 0 || h % 4 != 0 {
+        return Err(CmdError::Usage(format!(
+            "--size {text}: width and height must each be a positive multiple of 4 (the CFA tile)"
+        )));
+    }
     Ok((w, h))
 }
 
 /// Parses `E1,E2,..` (seconds) or `auto`.
 fn parse_bracket(text: &str, gain: f64) -> Result<ExposureMode, CmdError> {
-    if text.trim() == "auto" {
+    if matches!(text.trim(), "auto" | "oracle") {
         return Ok(ExposureMode::Auto);
     }
     let mut entries = Vec::new();
@@ -204,6 +210,14 @@ pub fn run(args: &SimulateArgs) -> Result<(), CmdError> {
         None => None,
     };
     let exposure = parse_bracket(&args.bracket, gain.unwrap_or(1.0))?;
+    // `auto`: the auto-bracket controller steers a fixed bracket from the frames (its first
+    // bracket is programmed before the first frame); `oracle`: the camera's own.
+    let controlled = args.bracket.trim() == "auto" && gain.is_none();
+    let exposure = if controlled {
+        ExposureMode::Fixed(BracketSchedule::single(1e-3, 1.0).expect("a valid exposure"))
+    } else {
+        exposure
+    };
     let seed = args.seed.trim().parse::<u64>().map_err(|_| {
         usage(format!(
             "--seed {:?}: expected a whole number >= 0",
@@ -250,6 +264,17 @@ pub fn run(args: &SimulateArgs) -> Result<(), CmdError> {
     let mut cam = VirtualCamera::new(config).map_err(|e| usage(e.to_string()))?;
     if let (Some(g), ExposureMode::Auto) = (gain, exposure) {
         cam.set_gain(g).map_err(|e| usage(format!("--gain: {e}")))?;
+    }
+    let limits = (
+        MIN_EXPOSURE_S,
+        cam.config().max_exposure_s().max(MIN_EXPOSURE_S),
+    );
+    let mut auto = controlled
+        .then(|| crate::cmd::run::auto_exposure(Some(limits), &cam.format()))
+        .flatten();
+    if let Some(a) = auto.as_mut() {
+        a.start(&mut cam)
+            .map_err(|e| CmdError::Runtime(format!("auto bracket: {e}")))?;
     }
     let mut meta = BTreeMap::new();
     meta.insert("generator".to_string(), "mesopic simulate".to_string());
@@ -319,6 +344,12 @@ pub fn run(args: &SimulateArgs) -> Result<(), CmdError> {
                 break;
             }
         };
+        if let Some(a) = auto.as_mut() {
+            if let Err(e) = a.after_frame(&mut cam, &buf, &info) {
+                failure = Some(CmdError::Runtime(format!("auto bracket: {e}")));
+                break;
+            }
+        }
         min_e = min_e.min(info.meta.exposure_s);
         max_e = max_e.max(info.meta.exposure_s);
         if to_writer.send((buf, info, *cam.truth())).is_err() {
