@@ -6,7 +6,10 @@
 //! Reading is linear (the `mcap` crate's sans-io reader over a buffered file), so a clip that
 //! was cut short, by a crash or a full disk, gives back every whole frame before the cut; the
 //! [`ClipReport`] says that it was truncated and how many frames were recovered, and lists
-//! gaps in the sequence numbers.
+//! gaps in the sequence numbers. A recording whose writer was killed ends in a chunk that was
+//! never closed (its header is a placeholder); the reader salvages that chunk's whole messages
+//! too, so every frame whose bytes reached the OS is recovered. The writer's [`FlushPolicy`]
+//! bounds what can be lost (see [`writer`]).
 
 pub mod reader;
 pub mod schema;
@@ -14,7 +17,9 @@ pub mod writer;
 
 pub use reader::{inspect, ClipReader, ClipReport, Gap};
 pub use schema::{SceneTruth, Telemetry};
-pub use writer::{ClipWriter, RecordingOptions, CLIP_METADATA_NAME};
+pub use writer::{
+    ClipWriter, FlushPolicy, RecordingOptions, SyncPolicy, WriteFailureKind, CLIP_METADATA_NAME,
+};
 
 use std::fmt;
 

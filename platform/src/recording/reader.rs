@@ -2,6 +2,14 @@
 //! truncated or damaged tail (every whole frame before it is delivered, then the reader stops and
 //! says why), and counting messages per channel, sequence gaps and distinct exposures as it goes.
 //!
+//! A recording whose writer died ends in a chunk that was never closed: the MCAP writer writes
+//! a placeholder chunk header (lengths all ones) and fills it in when the chunk closes. The
+//! `mcap` crate's reader stops at such a header. This reader then checks that the unfinished
+//! chunk follows exactly the messages it has read (the message indexes of the complete chunks
+//! count them) and salvages the chunk's records one by one, up to the first record that is cut
+//! or does not parse. Salvaged frames have no CRC (the chunk's was never written); after a kill
+//! their bytes are what the writer wrote, after a power loss they may not be (sync the clip).
+//!
 //! ```no_run
 //! # use mesopic_platform::recording::ClipReader;
 //! # use mesopic_platform::RawFrameBuf;
@@ -29,11 +37,19 @@ use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOp
 use mcap::McapError;
 use std::collections::BTreeMap;
 use std::fs::File;
-use std::io::Read;
+use std::io::{Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
 
 /// Smallest read from the file: large sequential reads (a raw frame is about 2 MB).
 const READ_SIZE: usize = 1 << 20;
+
+/// Largest read from the file at once: a record that claims more is read in pieces of this,
+/// so a damaged length costs memory only up to what the file really holds.
+const MAX_READ: usize = 8 << 20;
+
+/// Longest record the reader accepts (a 16-bit frame of 16k x 16k samples); a longer length
+/// is damage, reported as such instead of being allocated.
+const MAX_RECORD: usize = 1 << 29;
 
 /// Gaps listed individually in a report; more are only counted (a clip with thousands of gaps is
 /// broken in a way a list does not help with).
@@ -45,6 +61,20 @@ const MAX_DISTINCT: usize = 256;
 /// Bytes before the message data in an MCAP Message record: channel id (2), sequence (4), log
 /// time (8), publish time (8).
 const MESSAGE_HEADER_LEN: usize = 22;
+
+/// An MCAP record's opcode (1) and length (8).
+const OPCODE_LEN: u64 = 9;
+
+/// Bytes of an uncompressed chunk's header: start and end time (8 + 8), uncompressed size (8),
+/// CRC (4), compression string length (4) and an empty string, compressed size (8).
+const CHUNK_HEADER_LEN: u64 = 40;
+
+/// The placeholder the MCAP writer puts in an open chunk's length fields.
+const PLACEHOLDER: u64 = u64::MAX;
+
+/// Largest record salvaged from an unfinished chunk: [`MAX_RECORD`] (a larger length is
+/// damage, not a frame, and must not become an allocation).
+const MAX_SALVAGE_RECORD: u64 = MAX_RECORD as u64;
 
 /// A gap in the raw frames' sequence numbers.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -159,6 +189,15 @@ pub struct ClipReader {
     report: ClipReport,
     stats: StreamStats,
     cfa_cache: schema::CfaCache,
+    /// Message records seen, on any channel (checked against the message indexes before
+    /// salvaging an unfinished chunk).
+    messages_seen: u64,
+    /// Where salvaging an unfinished chunk has got to: (next record offset, file length).
+    salvage: Option<(u64, u64)>,
+    /// Raw frames recovered by salvage.
+    salvaged: u64,
+    /// The salvaged record being handled (grown once to a frame's size).
+    salvage_buf: Vec<u8>,
 }
 
 /// Pulls the next record out of the linear reader, reading the file as it asks, and hands it
@@ -180,7 +219,7 @@ fn with_next_record<R>(
             lin.notify_read(0);
             continue;
         }
-        let slot = lin.insert(need.max(READ_SIZE));
+        let slot = lin.insert(need.clamp(READ_SIZE, MAX_READ));
         let got = loop {
             match file.read(slot) {
                 Ok(n) => break n,
@@ -216,6 +255,12 @@ impl ClipReader {
                 Err(e) => return Err(ClipError::Io(format!("{}: {e}", path.display()))),
             }
         }
+        if n == 0 {
+            return Err(ClipError::NotMcap(format!(
+                "{}: empty file (0 bytes), not an MCAP clip",
+                path.display()
+            )));
+        }
         if n < magic.len() || magic != mcap::MAGIC {
             return Err(ClipError::NotMcap(format!(
                 "{}: not an MCAP file (it does not start with the MCAP magic bytes)",
@@ -225,7 +270,8 @@ impl ClipReader {
         let lin = LinearReader::new_with_options(
             LinearReaderOptions::default()
                 .with_skip_start_magic(true)
-                .with_validate_chunk_crcs(true),
+                .with_validate_chunk_crcs(true)
+                .with_record_length_limit(MAX_RECORD),
         );
         let mut reader = ClipReader {
             path: path.to_path_buf(),
@@ -263,6 +309,10 @@ impl ClipReader {
             },
             stats: StreamStats::default(),
             cfa_cache: schema::CfaCache::default(),
+            messages_seen: 0,
+            salvage: None,
+            salvaged: 0,
+            salvage_buf: Vec::new(),
         };
         let mut format_from_meta = None;
         loop {
@@ -353,14 +403,31 @@ impl ClipReader {
             return Ok(Advanced::End);
         }
         loop {
+            if self.salvage.is_some() {
+                match self.salvage_next(on_raw) {
+                    Some(Step::Continue) => continue,
+                    Some(Step::Raw) => {
+                        self.salvaged += 1;
+                        return Ok(Advanced::Raw);
+                    }
+                    Some(Step::RawChannel(f)) => return Ok(Advanced::RawChannel(f)),
+                    None => {
+                        self.done = true;
+                        return Ok(Advanced::End);
+                    }
+                }
+            }
             let channels = &mut self.channels;
             let raw_channel = &mut self.raw_channel;
             let metadata = &mut self.report.metadata;
+            let seen = &mut self.messages_seen;
             let rec = with_next_record(
                 &mut self.lin,
                 &mut self.file,
                 &mut self.eof,
-                |opcode, data| handle_record(opcode, data, channels, raw_channel, metadata, on_raw),
+                |opcode, data| {
+                    handle_record(opcode, data, channels, raw_channel, metadata, seen, on_raw)
+                },
             );
             let step = match rec {
                 Ok(Some(step)) => step,
@@ -377,6 +444,13 @@ impl ClipReader {
                     )));
                 }
                 Err(e) => {
+                    let cut = matches!(e, McapError::UnexpectedEof | McapError::UnexpectedEoc);
+                    if cut {
+                        if let Some(start) = self.find_unfinished_chunk() {
+                            self.salvage = Some(start);
+                            continue;
+                        }
+                    }
                     self.done = true;
                     self.report.truncated = Some(match e {
                         McapError::UnexpectedEof => {
@@ -393,6 +467,107 @@ impl ClipReader {
                 Step::RawChannel(f) => return Ok(Advanced::RawChannel(f)),
             }
         }
+    }
+
+    /// Reads `buf.len()` bytes at `at`; false if the file ends first or reading fails.
+    fn read_at(file: &mut File, at: u64, buf: &mut [u8]) -> bool {
+        file.seek(SeekFrom::Start(at)).is_ok() && file.read_exact(buf).is_ok()
+    }
+
+    /// After the linear reader stopped at a cut: walks the top-level records from the start
+    /// (lengths only) to the first one that is not complete. If that is an uncompressed chunk
+    /// with the writer's placeholder header, and the message indexes of the chunks before it
+    /// count exactly the messages read so far, returns where its records start and the file
+    /// length.
+    fn find_unfinished_chunk(&mut self) -> Option<(u64, u64)> {
+        let file_len = self.file.metadata().ok()?.len();
+        let mut pos = mcap::MAGIC.len() as u64;
+        let mut indexed = 0u64;
+        let mut head = [0u8; OPCODE_LEN as usize];
+        loop {
+            if !Self::read_at(&mut self.file, pos, &mut head) {
+                return None;
+            }
+            let opcode = head[0];
+            let len = u64::from_le_bytes(head[1..9].try_into().ok()?);
+            let body = pos + OPCODE_LEN;
+            match opcode {
+                op::CHUNK => {
+                    let mut h = [0u8; CHUNK_HEADER_LEN as usize];
+                    if !Self::read_at(&mut self.file, body, &mut h) {
+                        return None;
+                    }
+                    let compression_len = u32::from_le_bytes(h[28..32].try_into().ok()?);
+                    let compressed = u64::from_le_bytes(h[32..40].try_into().ok()?);
+                    let unfinished = len == PLACEHOLDER || compressed == PLACEHOLDER;
+                    if unfinished {
+                        let ok = compression_len == 0 && indexed == self.messages_seen;
+                        return ok.then_some((body + CHUNK_HEADER_LEN, file_len));
+                    }
+                }
+                op::MESSAGE_INDEX => {
+                    // channel id (2), then the entries' byte length (4), 16 bytes an entry.
+                    indexed += len.saturating_sub(6) / 16;
+                }
+                op::DATA_END | op::FOOTER => return None,
+                _ => {}
+            }
+            match body.checked_add(len) {
+                Some(next) if next <= file_len => pos = next,
+                _ => return None,
+            }
+        }
+    }
+
+    /// The next record of an unfinished chunk being salvaged, handled like any other; `None`
+    /// (and the report says why) where the chunk's records stop.
+    fn salvage_next(&mut self, on_raw: &mut dyn FnMut(&[u8])) -> Option<Step> {
+        let (pos, end) = self.salvage?;
+        let mut head = [0u8; OPCODE_LEN as usize];
+        let stop = |r: &mut ClipReader, why: &str| {
+            r.salvage = None;
+            r.report.truncated = Some(format!(
+                "the recording was not finished (its writer was killed or lost power): its \
+                 last chunk was never closed; {} frames recovered from that chunk without a \
+                 CRC check, {why}",
+                r.salvaged
+            ));
+            None
+        };
+        if pos + OPCODE_LEN > end || !Self::read_at(&mut self.file, pos, &mut head) {
+            return stop(self, "up to the end of the file");
+        }
+        let opcode = head[0];
+        let len = u64::from_le_bytes(head[1..9].try_into().ok()?);
+        if !matches!(opcode, op::SCHEMA | op::CHANNEL | op::MESSAGE) || len > MAX_SALVAGE_RECORD {
+            return stop(self, "up to bytes that are not a record");
+        }
+        if len > end - pos - OPCODE_LEN {
+            return stop(self, "up to a record the file ends in the middle of");
+        }
+        let mut buf = std::mem::take(&mut self.salvage_buf);
+        buf.resize(len as usize, 0);
+        if !Self::read_at(&mut self.file, pos + OPCODE_LEN, &mut buf) {
+            self.salvage_buf = buf;
+            return stop(self, "up to a read error");
+        }
+        self.salvage = Some((pos + OPCODE_LEN + len, end));
+        let step = handle_record(
+            opcode,
+            &buf,
+            &mut self.channels,
+            &mut self.raw_channel,
+            &mut self.report.metadata,
+            &mut self.messages_seen,
+            on_raw,
+        );
+        self.salvage_buf = buf;
+        Some(step)
+    }
+
+    /// Raw frames recovered from an unfinished chunk (a recording whose writer was killed).
+    pub fn salvaged_frames(&self) -> u64 {
+        self.salvaged
     }
 
     fn finish_frame(&mut self, info: &FrameInfo) {
@@ -510,10 +685,12 @@ fn handle_record(
     channels: &mut BTreeMap<u16, (String, u64)>,
     raw_channel: &mut Option<u16>,
     metadata: &mut BTreeMap<String, String>,
+    messages_seen: &mut u64,
     on_raw: &mut dyn FnMut(&[u8]),
 ) -> Step {
     match opcode {
         op::MESSAGE => {
+            *messages_seen += 1;
             if data.len() < MESSAGE_HEADER_LEN {
                 return Step::Continue;
             }
@@ -527,7 +704,7 @@ fn handle_record(
             }
         }
         op::CHANNEL => {
-            let Ok(mcap::records::Record::Channel(ch)) = mcap::parse_record(opcode, data) else {
+            let Some(ch) = parse_channel(data) else {
                 return Step::Continue;
             };
             // The summary section repeats channels: count each id once.
@@ -541,15 +718,81 @@ fn handle_record(
             }
         }
         op::METADATA => {
-            if let Ok(mcap::records::Record::Metadata(m)) = mcap::parse_record(opcode, data) {
-                if m.name == CLIP_METADATA_NAME {
-                    *metadata = m.metadata;
+            let mut b = Fields(data);
+            if let (Some(name), Some(map)) = (b.string(), b.map()) {
+                if name == CLIP_METADATA_NAME {
+                    *metadata = map;
                 }
             }
         }
         _ => {}
     }
     Step::Continue
+}
+
+/// The fields of a Channel record the reader uses.
+struct ChannelRecord {
+    id: u16,
+    topic: String,
+    metadata: BTreeMap<String, String>,
+}
+
+/// Reads the little-endian fields of a record, every length checked against the bytes left.
+/// (The `mcap` crate's own parser reserves a string's declared length before reading it, so a
+/// damaged length in a small record can ask for gigabytes: found by the clip_reader fuzz
+/// target.)
+struct Fields<'a>(&'a [u8]);
+
+impl<'a> Fields<'a> {
+    fn take(&mut self, n: usize) -> Option<&'a [u8]> {
+        if n > self.0.len() {
+            return None;
+        }
+        let (head, rest) = self.0.split_at(n);
+        self.0 = rest;
+        Some(head)
+    }
+
+    fn u16(&mut self) -> Option<u16> {
+        Some(u16::from_le_bytes(self.take(2)?.try_into().ok()?))
+    }
+
+    fn u32(&mut self) -> Option<u32> {
+        Some(u32::from_le_bytes(self.take(4)?.try_into().ok()?))
+    }
+
+    fn string(&mut self) -> Option<String> {
+        let n = self.u32()? as usize;
+        String::from_utf8(self.take(n)?.to_vec()).ok()
+    }
+
+    /// A string-to-string map: its byte length, then key and value strings.
+    fn map(&mut self) -> Option<BTreeMap<String, String>> {
+        let n = self.u32()? as usize;
+        let mut inner = Fields(self.take(n)?);
+        let mut m = BTreeMap::new();
+        while !inner.0.is_empty() {
+            let k = inner.string()?;
+            let v = inner.string()?;
+            m.insert(k, v);
+        }
+        Some(m)
+    }
+}
+
+/// Parses a Channel record: id, schema id, topic, message encoding, metadata.
+fn parse_channel(data: &[u8]) -> Option<ChannelRecord> {
+    let mut b = Fields(data);
+    let id = b.u16()?;
+    let _schema_id = b.u16()?;
+    let topic = b.string()?;
+    let _encoding = b.string()?;
+    let metadata = b.map()?;
+    Some(ChannelRecord {
+        id,
+        topic,
+        metadata,
+    })
 }
 
 enum Pumped {

@@ -1,17 +1,43 @@
 //! The clip writer: an MCAP file with the raw channel always, and the processed, telemetry and
-//! scene channels when asked for. Chunked and uncompressed; every [`RecordingOptions::
-//! flush_every_frames`] raw frames the current chunk is closed and the file flushed, so a crash
-//! loses at most that many frames (plus whatever the OS had not yet written).
+//! scene channels when asked for. Chunked and uncompressed. When a chunk is closed, and so how
+//! much a crash can lose, is the writer's [`FlushPolicy`]:
+//!
+//! - a chunk is closed after [`FlushPolicy::every_frames`] raw frames, once it holds more than
+//!   [`RecordingOptions::chunk_size`] bytes, or once its first frame is [`FlushPolicy::every`]
+//!   old (wall clock), whichever comes first; closing writes the chunk's real header and its
+//!   message indexes and hands every byte to the OS;
+//! - [`FlushPolicy::sync`] says when closed chunks are also forced to the disk (`fsync`).
+//!
+//! Data-loss bound (the guarantees of `docs/robustness.md`):
+//!
+//! - **the process dies** (SIGKILL, abort, panic) while the OS keeps running: every frame whose
+//!   bytes reached the OS is recovered by [`super::ClipReader`] (it salvages the whole messages
+//!   of a chunk that was never closed). Lost are only frames still in this process's write
+//!   buffer: never more than the frames since the last chunk close, i.e. at most
+//!   `every_frames` frames and at most `every` of wall time;
+//! - **power loss or a kernel crash**: frames in chunks that were synced survive. With
+//!   [`SyncPolicy::EveryChunk`] at most one chunk is lost (`every_frames` frames / `every`);
+//!   with [`SyncPolicy::AtMostEvery`]`(d)` at most `d` plus one chunk; with
+//!   [`SyncPolicy::Never`] (the default of [`ClipWriter::create`]) whatever the kernel had not
+//!   yet written back (on Linux typically up to about 30 s of dirty pages);
+//! - **disk full, file-size limit or a write error**: the call returns a clear
+//!   [`ClipError::Io`] (see [`ClipWriter::failure`] for the kind), the file is cut back to the
+//!   end of the last complete chunk and closed with a Data End record, a footer and the end
+//!   magic, so every MCAP reader opens it; the frames after that chunk (at most one chunk) are
+//!   lost. Every later write returns the same error.
 
 use super::schema::{self, SceneTruth, Telemetry};
 use super::ClipError;
 use crate::source::{FrameFormat, FrameInfo, RawFrameBuf};
-use mcap::records::MessageHeader;
+use mcap::records::{op, MessageHeader};
 use mcap::WriteOptions;
 use std::collections::BTreeMap;
 use std::fs::File;
-use std::io::BufWriter;
+use std::io::{self, BufWriter, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
 
 /// Default target chunk size: 4 MiB holds two full 1320x736 raw frames; bigger chunks only
 /// delay what a reader of a crashed file can recover.
@@ -20,8 +46,145 @@ pub const DEFAULT_CHUNK_SIZE: u64 = 4 << 20;
 /// Default flush interval in raw frames: at 30 fps a crash loses at most a third of a second.
 pub const DEFAULT_FLUSH_EVERY: u32 = 10;
 
-/// I/O buffer of the file writer: large sequential writes, about one raw frame.
-const FILE_BUFFER: usize = 2 << 20;
+/// I/O buffer of the file writer: large sequential writes, about one raw frame. It is also
+/// what a killed process can lose of an open chunk beyond the frames in complete chunks.
+pub const FILE_BUFFER: usize = 2 << 20;
+
+/// Linux `errno` values of a full disk (ENOSPC), an exceeded quota (EDQUOT) and an exceeded
+/// file-size limit (EFBIG, `ulimit -f` with SIGXFSZ ignored): std names only some of them.
+const ENOSPC: i32 = 28;
+const EDQUOT: i32 = 122;
+const EFBIG: i32 = 27;
+
+/// When closed chunks are forced from the OS's cache to the disk.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SyncPolicy {
+    /// Never `fsync` while recording (only [`ClipWriter::sync`] and the end of a
+    /// [`ClipWriter::finish`] with another policy do): survives a killed process, not a power
+    /// loss. The fastest; the default.
+    Never,
+    /// `fsync` (data only) after every chunk: a power loss loses at most one chunk.
+    EveryChunk,
+    /// `fsync` after a chunk closes if the last sync is at least this old: a power loss loses
+    /// at most this long plus one chunk. Bounds the sync rate on slow media (SD cards).
+    AtMostEvery(Duration),
+}
+
+/// When the writer closes a chunk (hands it to the OS) and syncs it to the disk: the flush
+/// interval, and with it the data-loss bound of the module docs.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FlushPolicy {
+    /// Close the chunk every this many raw frames (0 = not by count). Mirrors
+    /// [`RecordingOptions::flush_every_frames`].
+    pub every_frames: u32,
+    /// Close the chunk once its first message is this old (wall clock), checked on every write
+    /// and by [`ClipWriter::poll`] (call it when frames stop coming). `None`: not by time.
+    pub every: Option<Duration>,
+    /// When closed chunks are synced to the disk.
+    pub sync: SyncPolicy,
+}
+
+impl FlushPolicy {
+    /// The policy [`ClipWriter::create`] uses: close every `options.flush_every_frames` raw
+    /// frames, no time limit, no fsync.
+    pub fn from_options(options: &RecordingOptions) -> FlushPolicy {
+        FlushPolicy {
+            every_frames: options.flush_every_frames,
+            every: None,
+            sync: SyncPolicy::Never,
+        }
+    }
+}
+
+impl Default for FlushPolicy {
+    fn default() -> Self {
+        FlushPolicy::from_options(&RecordingOptions::default())
+    }
+}
+
+/// What made a write fail (the writer is stopped and the file closed, see the module docs).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum WriteFailureKind {
+    /// No space left on the device, or the disk quota is exceeded.
+    DiskFull,
+    /// The file reached the process's file-size limit (`ulimit -f`).
+    FileTooLarge,
+    /// Any other write error (I/O error, device removed, ...).
+    WriteFailed,
+}
+
+impl WriteFailureKind {
+    /// A short name for messages: `disk full`, `disk full: file size limit reached`, `write
+    /// failed`.
+    pub fn name(self) -> &'static str {
+        match self {
+            WriteFailureKind::DiskFull => "disk full",
+            WriteFailureKind::FileTooLarge => "disk full: file size limit reached",
+            WriteFailureKind::WriteFailed => "write failed",
+        }
+    }
+
+    fn of(e: &io::Error) -> WriteFailureKind {
+        match e.raw_os_error() {
+            Some(ENOSPC) | Some(EDQUOT) => WriteFailureKind::DiskFull,
+            Some(EFBIG) => WriteFailureKind::FileTooLarge,
+            _ => WriteFailureKind::WriteFailed,
+        }
+    }
+}
+
+/// The words of an MCAP write error: the OS's for I/O errors (the crate's own text for them is
+/// generic), else the crate's.
+fn describe(e: &mcap::McapError) -> String {
+    match e {
+        mcap::McapError::Io(io) => io.to_string(),
+        other => other.to_string(),
+    }
+}
+
+/// The end of a clip whose writing failed: a Data End record (CRC 0 = not computed), a footer
+/// with no summary (offsets 0), and the end magic. 50 bytes, so it fits where the failed chunk
+/// was.
+fn closing_records() -> [u8; 50] {
+    let mut b = [0u8; 50];
+    b[0] = op::DATA_END;
+    b[1..9].copy_from_slice(&4u64.to_le_bytes());
+    // b[9..13]: data section CRC 0.
+    b[13] = op::FOOTER;
+    b[14..22].copy_from_slice(&20u64.to_le_bytes());
+    // b[22..42]: summary start, summary offset start, summary CRC, all 0.
+    b[42..50].copy_from_slice(mcap::MAGIC);
+    b
+}
+
+/// The file under the MCAP writer. Once the clip was closed after a failure it refuses every
+/// write, so the MCAP writer's own clean-up (its drop flushes and writes a summary) cannot
+/// write past the closing records.
+struct Sink {
+    file: Arc<File>,
+    closed: Arc<AtomicBool>,
+}
+
+impl Write for Sink {
+    fn write(&mut self, buf: &[u8]) -> io::Result<usize> {
+        if self.closed.load(Ordering::Relaxed) {
+            return Err(io::Error::other(
+                "the clip was closed after a write failure",
+            ));
+        }
+        (&*self.file).write(buf)
+    }
+
+    fn flush(&mut self) -> io::Result<()> {
+        Ok(())
+    }
+}
+
+impl Seek for Sink {
+    fn seek(&mut self, pos: SeekFrom) -> io::Result<u64> {
+        (&*self.file).seek(pos)
+    }
+}
 
 /// How a clip is written.
 #[derive(Debug, Clone, PartialEq)]
@@ -57,9 +220,25 @@ impl Default for RecordingOptions {
 pub const CLIP_METADATA_NAME: &str = "mesopic.clip";
 
 /// Writes a clip. Buffers are reserved in [`ClipWriter::create`]; [`ClipWriter::finish`] writes
-/// the summary (dropping the writer finishes too, silently).
+/// the summary (dropping the writer finishes too, silently). When chunks are closed and synced
+/// is its [`FlushPolicy`] (module docs: the data-loss bound).
 pub struct ClipWriter {
-    mcap: mcap::Writer<BufWriter<File>>,
+    mcap: mcap::Writer<BufWriter<Sink>>,
+    file: Arc<File>,
+    closed: Arc<AtomicBool>,
+    policy: FlushPolicy,
+    chunk_size: u64,
+    /// Message bytes in the open chunk.
+    chunk_bytes: u64,
+    /// When the open chunk got its first message.
+    chunk_started: Option<Instant>,
+    /// File length at the end of the last complete chunk (and its message indexes).
+    durable_end: u64,
+    /// Raw frames in complete chunks, and in synced ones.
+    durable_frames: u64,
+    synced_frames: u64,
+    last_sync: Instant,
+    failure: Option<(WriteFailureKind, ClipError)>,
     path: PathBuf,
     format: FrameFormat,
     raw_channel: u16,
@@ -68,31 +247,64 @@ pub struct ClipWriter {
     scene_channel: Option<u16>,
     bytes: Vec<u8>,
     text: String,
-    flush_every: u32,
     since_flush: u32,
     frames: u64,
     message_seq: u32,
 }
 
 impl ClipWriter {
-    /// Creates `path` for frames of `format`.
+    /// Creates `path` for frames of `format`, closing chunks as `options` says
+    /// ([`FlushPolicy::from_options`]: every `flush_every_frames` frames, no fsync).
     pub fn create(
         path: &Path,
         format: FrameFormat,
         options: &RecordingOptions,
     ) -> Result<ClipWriter, ClipError> {
+        Self::create_with_policy(path, format, options, FlushPolicy::from_options(options))
+    }
+
+    /// Creates `path` for frames of `format` with an explicit flush policy (the policy's
+    /// `every_frames` wins over `options.flush_every_frames`). The header, schemas, channels
+    /// and metadata reach the OS before this returns, so even a clip killed before its first
+    /// chunk closes opens as a clip.
+    pub fn create_with_policy(
+        path: &Path,
+        format: FrameFormat,
+        options: &RecordingOptions,
+        policy: FlushPolicy,
+    ) -> Result<ClipWriter, ClipError> {
         format
             .validate()
             .map_err(|e| ClipError::Format(format!("{}: {e}", path.display())))?;
-        let io = |e: mcap::McapError| ClipError::Io(format!("{}: {e}", path.display()));
-        let file = File::create(path)
-            .map_err(|e| ClipError::Io(format!("{}: cannot create: {e}", path.display())))?;
+        let io = |e: mcap::McapError| {
+            let kind = match &e {
+                mcap::McapError::Io(io) => WriteFailureKind::of(io),
+                _ => WriteFailureKind::WriteFailed,
+            };
+            ClipError::Io(format!(
+                "{}: {} ({})",
+                path.display(),
+                kind.name(),
+                describe(&e)
+            ))
+        };
+        let file = Arc::new(
+            File::create(path)
+                .map_err(|e| ClipError::Io(format!("{}: cannot create: {e}", path.display())))?,
+        );
+        let closed = Arc::new(AtomicBool::new(false));
+        let sink = Sink {
+            file: Arc::clone(&file),
+            closed: Arc::clone(&closed),
+        };
+        // The writer closes chunks itself (size, frame count, age), so that it knows where
+        // every complete chunk ends: the MCAP writer's own size limit is off.
         let mut mcap = WriteOptions::new()
             .compression(None)
-            .chunk_size(Some(options.chunk_size.max(1)))
+            .chunk_size(None)
             .profile("")
             .library(concat!("mesopic-platform/", env!("CARGO_PKG_VERSION")))
-            .create(BufWriter::with_capacity(FILE_BUFFER, file))
+            .create(BufWriter::with_capacity(FILE_BUFFER, sink))
             .map_err(io)?;
         let mut meta = BTreeMap::new();
         meta.insert("width".to_string(), format.width.to_string());
@@ -165,8 +377,25 @@ impl ClipWriter {
         let processed_bytes = options
             .processed
             .map_or(0, |(w, h)| schema::processed_message_capacity(w, h));
+        // Schemas, channels and metadata to the OS now: a clip killed before its first chunk
+        // closes still opens (with no frames).
+        mcap.flush().map_err(io)?;
+        let durable_end = (&*file)
+            .stream_position()
+            .map_err(|e| ClipError::Io(format!("{}: {e}", path.display())))?;
         Ok(ClipWriter {
             mcap,
+            file,
+            closed,
+            policy,
+            chunk_size: options.chunk_size.max(1),
+            chunk_bytes: 0,
+            chunk_started: None,
+            durable_end,
+            durable_frames: 0,
+            synced_frames: 0,
+            last_sync: Instant::now(),
+            failure: None,
             path: path.to_path_buf(),
             format,
             raw_channel,
@@ -175,15 +404,79 @@ impl ClipWriter {
             scene_channel,
             bytes: Vec::with_capacity(schema::raw_message_capacity(&format).max(processed_bytes)),
             text: String::with_capacity(4096),
-            flush_every: options.flush_every_frames,
             since_flush: 0,
             frames: 0,
             message_seq: 0,
         })
     }
 
-    fn io(&self, e: mcap::McapError) -> ClipError {
-        ClipError::Io(format!("{}: {e}", self.path.display()))
+    /// Stops the writer after a failed write: classifies the error, cuts the file back to the
+    /// last complete chunk and closes it there (best effort), and returns the error every
+    /// later call repeats.
+    fn fail(&mut self, e: mcap::McapError) -> ClipError {
+        let kind = match &e {
+            mcap::McapError::Io(io) => WriteFailureKind::of(io),
+            _ => WriteFailureKind::WriteFailed,
+        };
+        self.closed.store(true, Ordering::Relaxed);
+        let kept = match close_after_failure(&self.file, self.durable_end) {
+            Ok(()) => format!(
+                "the file is closed after the last complete chunk and holds {} frames",
+                self.durable_frames
+            ),
+            Err(s) => format!(
+                "closing the file failed too ({s}); it still opens and holds at least {} frames",
+                self.durable_frames
+            ),
+        };
+        let err = ClipError::Io(format!(
+            "{}: {} after {} frames ({}); recording stopped, {kept}",
+            self.path.display(),
+            kind.name(),
+            self.frames,
+            describe(&e),
+        ));
+        self.failure = Some((kind, err.clone()));
+        err
+    }
+
+    fn check_failed(&self) -> Result<(), ClipError> {
+        match &self.failure {
+            Some((_, e)) => Err(e.clone()),
+            None => Ok(()),
+        }
+    }
+
+    /// Writes one message (from `bytes`, or `text` for the JSON channels) to the open chunk and
+    /// closes the chunk if it is full or old.
+    fn put(&mut self, channel_id: u16, timestamp_ns: u64, msg: Msg) -> Result<(), ClipError> {
+        let header = self.header(channel_id, timestamp_ns);
+        let data = match msg {
+            Msg::Raw | Msg::Bytes => &self.bytes[..],
+            Msg::Text => self.text.as_bytes(),
+        };
+        let len = data.len() as u64;
+        if let Err(e) = self.mcap.write_to_known_channel(&header, data) {
+            return Err(self.fail(e));
+        }
+        self.chunk_bytes += len;
+        self.chunk_started.get_or_insert_with(Instant::now);
+        if matches!(msg, Msg::Raw) {
+            self.frames += 1;
+            self.since_flush += 1;
+        }
+        let by_count = self.policy.every_frames > 0 && self.since_flush >= self.policy.every_frames;
+        if by_count || self.chunk_bytes > self.chunk_size || self.chunk_is_old() {
+            self.flush()?;
+        }
+        Ok(())
+    }
+
+    fn chunk_is_old(&self) -> bool {
+        match (self.policy.every, self.chunk_started) {
+            (Some(limit), Some(t)) => t.elapsed() >= limit,
+            _ => false,
+        }
     }
 
     fn header(&mut self, channel_id: u16, timestamp_ns: u64) -> MessageHeader {
@@ -208,17 +501,9 @@ impl ClipWriter {
                 self.format.height
             )));
         }
+        self.check_failed()?;
         schema::encode_raw(frame.format(), frame.data(), info, &mut self.bytes);
-        let header = self.header(self.raw_channel, info.meta.timestamp_ns);
-        self.mcap
-            .write_to_known_channel(&header, &self.bytes)
-            .map_err(|e| self.io(e))?;
-        self.frames += 1;
-        self.since_flush += 1;
-        if self.flush_every > 0 && self.since_flush >= self.flush_every {
-            self.flush()?;
-        }
-        Ok(())
+        self.put(self.raw_channel, info.meta.timestamp_ns, Msg::Raw)
     }
 
     /// Appends one processed frame: packed 8-bit RGB of the size given in the options.
@@ -237,11 +522,9 @@ impl ClipWriter {
                 3 * w * h
             )));
         }
+        self.check_failed()?;
         schema::encode_processed(rgb, w, h, timestamp_ns, &mut self.bytes);
-        let header = self.header(id, timestamp_ns);
-        self.mcap
-            .write_to_known_channel(&header, &self.bytes)
-            .map_err(|e| self.io(e))
+        self.put(id, timestamp_ns, Msg::Bytes)
     }
 
     /// Appends one telemetry message.
@@ -252,11 +535,9 @@ impl ClipWriter {
                 self.path.display()
             )));
         };
+        self.check_failed()?;
         schema::encode_telemetry(t, &mut self.text);
-        let header = self.header(id, t.timestamp_ns);
-        self.mcap
-            .write_to_known_channel(&header, self.text.as_bytes())
-            .map_err(|e| self.io(e))
+        self.put(id, t.timestamp_ns, Msg::Text)
     }
 
     /// Appends one scene-truth message.
@@ -267,18 +548,71 @@ impl ClipWriter {
                 self.path.display()
             )));
         };
+        self.check_failed()?;
         schema::encode_scene(s, &mut self.text);
-        let header = self.header(id, s.timestamp_ns);
-        self.mcap
-            .write_to_known_channel(&header, self.text.as_bytes())
-            .map_err(|e| self.io(e))
+        self.put(id, s.timestamp_ns, Msg::Text)
     }
 
-    /// Closes the current chunk and flushes the file: everything written so far survives a
-    /// crash from here on.
+    /// Closes the current chunk and hands the file to the OS (and syncs it if the policy says
+    /// so): everything written so far survives a killed process from here on.
     pub fn flush(&mut self) -> Result<(), ClipError> {
+        self.check_failed()?;
+        if let Err(e) = self.mcap.flush() {
+            return Err(self.fail(e));
+        }
         self.since_flush = 0;
-        self.mcap.flush().map_err(|e| self.io(e))
+        self.chunk_bytes = 0;
+        self.chunk_started = None;
+        match (&*self.file).stream_position() {
+            Ok(end) => self.durable_end = end,
+            Err(e) => return Err(self.fail(mcap::McapError::Io(e))),
+        }
+        self.durable_frames = self.frames;
+        let sync = match self.policy.sync {
+            SyncPolicy::Never => false,
+            SyncPolicy::EveryChunk => true,
+            SyncPolicy::AtMostEvery(d) => self.last_sync.elapsed() >= d,
+        };
+        if sync {
+            self.sync_now()?;
+        }
+        Ok(())
+    }
+
+    fn sync_now(&mut self) -> Result<(), ClipError> {
+        if let Err(e) = self.file.sync_data() {
+            return Err(self.fail(mcap::McapError::Io(e)));
+        }
+        self.last_sync = Instant::now();
+        self.synced_frames = self.durable_frames;
+        Ok(())
+    }
+
+    /// Closes the current chunk and forces the file to the disk now, whatever the policy:
+    /// everything written so far survives a power loss from here on.
+    pub fn sync(&mut self) -> Result<(), ClipError> {
+        self.flush()?;
+        self.sync_now()
+    }
+
+    /// Closes the open chunk if it is older than [`FlushPolicy::every`]: call it from the
+    /// recording loop when no frame came for a while (a stalled camera), so that the time
+    /// bound holds without new frames. Cheap when there is nothing to do.
+    pub fn poll(&mut self) -> Result<(), ClipError> {
+        if self.chunk_is_old() {
+            self.flush()?;
+        }
+        Ok(())
+    }
+
+    /// The flush policy in force.
+    pub fn flush_policy(&self) -> FlushPolicy {
+        self.policy
+    }
+
+    /// Changes the flush policy from the next write on.
+    pub fn set_flush_policy(&mut self, policy: FlushPolicy) {
+        self.policy = policy;
     }
 
     /// Raw frames written so far.
@@ -286,12 +620,73 @@ impl ClipWriter {
         self.frames
     }
 
-    /// Writes the summary, footer and end magic, and flushes. Returns the raw frame count.
-    pub fn finish(mut self) -> Result<u64, ClipError> {
-        self.mcap.finish().map_err(|e| self.io(e))?;
-        let (frames, path) = (self.frames, self.path);
-        std::io::Write::flush(&mut self.mcap.into_inner())
-            .map_err(|e| ClipError::Io(format!("{}: {e}", path.display())))?;
-        Ok(frames)
+    /// Raw frames in closed chunks: a reader recovers at least these after the process is
+    /// killed.
+    pub fn durable_frames(&self) -> u64 {
+        self.durable_frames
     }
+
+    /// Raw frames in chunks synced to the disk: these survive a power loss.
+    pub fn synced_frames(&self) -> u64 {
+        self.synced_frames
+    }
+
+    /// Why the writer stopped, if a write failed (disk full, file-size limit, I/O error).
+    pub fn failure(&self) -> Option<WriteFailureKind> {
+        self.failure.as_ref().map(|(k, _)| *k)
+    }
+
+    /// Writes the summary, footer and end magic, and flushes (and syncs unless the policy is
+    /// [`SyncPolicy::Never`]). Returns the raw frame count. After a failed write it returns
+    /// that failure (the file was already closed after the last complete chunk).
+    pub fn finish(mut self) -> Result<u64, ClipError> {
+        self.flush()?;
+        if let Err(e) = self.mcap.finish() {
+            return Err(self.fail(e));
+        }
+        let (frames, durable_end, durable_frames) =
+            (self.frames, self.durable_end, self.durable_frames);
+        let (path, file, closed) = (
+            self.path.clone(),
+            Arc::clone(&self.file),
+            self.closed.clone(),
+        );
+        let sync = self.policy.sync != SyncPolicy::Never;
+        let mut inner = self.mcap.into_inner();
+        let done = inner
+            .flush()
+            .and_then(|()| if sync { file.sync_all() } else { Ok(()) });
+        match done {
+            Ok(()) => Ok(frames),
+            Err(e) => {
+                closed.store(true, Ordering::Relaxed);
+                let kept = match close_after_failure(&file, durable_end) {
+                    Ok(()) => format!("the file is closed and holds all {durable_frames} frames"),
+                    Err(s) => format!("closing the file failed too ({s})"),
+                };
+                Err(ClipError::Io(format!(
+                    "{}: {} while writing the summary ({e}); {kept}",
+                    path.display(),
+                    WriteFailureKind::of(&e).name()
+                )))
+            }
+        }
+    }
+}
+
+/// Cuts `file` back to `end` (the end of the last complete chunk) and closes the clip there
+/// with [`closing_records`], synced.
+fn close_after_failure(file: &File, end: u64) -> io::Result<()> {
+    use std::os::unix::fs::FileExt;
+    file.set_len(end)?;
+    file.write_all_at(&closing_records(), end)?;
+    file.sync_all()
+}
+
+/// Which buffer a message is in, and whether it is a raw frame.
+#[derive(Clone, Copy)]
+enum Msg {
+    Raw,
+    Bytes,
+    Text,
 }

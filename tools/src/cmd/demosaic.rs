@@ -69,6 +69,14 @@ pub fn run(args: &DemosaicArgs) -> Result<(), CmdError> {
         .map_err(|e| usage(format!("--denoise: {e}")))?;
     let isa = Isa::parse(&args.isa).map_err(|e| usage(format!("--isa: {e}")))?;
     four::FourFormat::of(&args.out)?;
+    if let Some(b) = args.bit_depth.filter(|b| !(1..=16).contains(b)) {
+        return Err(usage(format!(
+            "--bit-depth {b}: expected 1 to 16 bits per sample"
+        )));
+    }
+    if args.threads == Some(0) {
+        return Err(usage("--threads 0: expected at least 1".into()));
+    }
     let still = raw::read_raw(&args.raw)?;
     let name = args.raw.display();
     let bit_depth = args.bit_depth.unwrap_or(still.bit_depth);

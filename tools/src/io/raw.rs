@@ -22,18 +22,24 @@ pub fn read_raw(path: &Path) -> Result<RawStill, CmdError> {
     let name = path.display();
     let bytes = std::fs::read(path)
         .map_err(|e| CmdError::Usage(format!("{name}: cannot read the raw still: {e}")))?;
+    read_raw_bytes(&name.to_string(), &bytes)
+}
+
+/// Parses a raw still held in memory (PNG, TIFF or P5 PGM, detected from the first bytes);
+/// `name` names it in errors. The entry point of the fuzz target `raw_still`.
+pub fn read_raw_bytes(name: &str, bytes: &[u8]) -> Result<RawStill, CmdError> {
     if bytes.is_empty() {
         return Err(CmdError::Usage(format!("{name}: the file is empty")));
     }
     let still = if bytes.starts_with(b"P5") {
-        read_pgm(&name.to_string(), &bytes)?
+        read_pgm(name, bytes)?
     } else if bytes.starts_with(b"P2") || bytes.starts_with(b"P6") || bytes.starts_with(b"P3") {
         return Err(CmdError::Usage(format!(
             "{name}: only binary greyscale PGM (P5) is a raw still; this is a {} file",
             String::from_utf8_lossy(&bytes[..2])
         )));
     } else {
-        read_with_image(&name.to_string(), &bytes)?
+        read_with_image(name, bytes)?
     };
     if still.width == 0 || still.height == 0 {
         return Err(CmdError::Usage(format!(
@@ -141,6 +147,14 @@ fn read_pgm(name: &str, bytes: &[u8]) -> Result<RawStill, CmdError> {
             .map(|c| u16::from_be_bytes([c[0], c[1]]))
             .collect()
     };
+    if let Some(i) = data.iter().position(|&v| v as usize > maxval) {
+        return Err(CmdError::Usage(format!(
+            "{name}: PGM sample {} at ({}, {}) is above the maxval {maxval}",
+            data[i],
+            i % width,
+            i / width
+        )));
+    }
     let bit_depth = (u16::BITS - (maxval as u16).leading_zeros()) as u8;
     Ok(RawStill {
         width,
