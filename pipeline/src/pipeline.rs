@@ -22,6 +22,7 @@ use crate::color::ColorTransform;
 use crate::demosaic::{DemosaicConfig, Demosaicer};
 use crate::error::PipelineError;
 use crate::frame::{FrameMeta, MosaicView};
+use crate::isa::Isa;
 use crate::model::adaptation::{
     AdaptationParams, AdaptationReport, AdaptationState, Class, GoalHistogram, Thresholds,
 };
@@ -66,6 +67,9 @@ pub struct PipelineSettings {
     pub start: StartState,
     /// Time the stages with `Instant` (see the module docs).
     pub measure_stages: bool,
+    /// Instruction set of every stage that can choose one (demosaic, merge), overriding
+    /// `demosaic.isa`; `None` keeps each stage's own (detected) choice. `mesopic bench --isa`.
+    pub isa: Option<Isa>,
 }
 
 impl Default for PipelineSettings {
@@ -79,6 +83,7 @@ impl Default for PipelineSettings {
             render: RenderSettings::default(),
             start: StartState::AdaptedToGoal,
             measure_stages: false,
+            isa: None,
         }
     }
 }
@@ -88,6 +93,9 @@ impl Default for PipelineSettings {
 pub struct StageTimings {
     pub demosaic_us: f64,
     pub merge_us: f64,
+    /// The goal histograms over the frame (the per-pixel part of the adaptation update).
+    pub stats_us: f64,
+    /// The adaptation step itself (goal from the histograms, thresholds advanced).
     pub adapt_us: f64,
     pub render_us: f64,
 }
@@ -173,6 +181,7 @@ impl Pipeline {
             cfa,
             DemosaicConfig {
                 threads,
+                isa: settings.isa.unwrap_or(settings.demosaic.isa),
                 ..settings.demosaic
             },
         )?;
@@ -198,7 +207,10 @@ impl Pipeline {
             demosaicer: DemosaicerBox(demosaicer),
             spare: Rgbp::new(width, height),
             window: ExposureWindow::new(width, height, settings.exposures)?,
-            merger: HdrMerger::new(threads)?,
+            merger: match settings.isa {
+                Some(isa) => HdrMerger::new(threads)?.with_isa(isa)?,
+                None => HdrMerger::new(threads)?,
+            },
             lmsr: Rgbp::new(width, height),
             y: Plane::new(width, height),
             mask: Plane::new(width, height),
@@ -370,6 +382,8 @@ impl Pipeline {
                 self.rods.add(rv);
             }
         }
+        let stats_us = us(t);
+        let t = timed.then(Instant::now);
         let goal = Thresholds {
             cones: self.cones.goal(),
             rods: self.rods.goal(),
@@ -419,6 +433,7 @@ impl Pipeline {
             timings: StageTimings {
                 demosaic_us: self.last_demosaic_us,
                 merge_us,
+                stats_us,
                 adapt_us,
                 render_us,
             },
