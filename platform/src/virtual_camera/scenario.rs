@@ -358,12 +358,16 @@ impl Scenario {
                         Light {
                             name: "candle",
                             illuminant: Illuminant::Planck(1900.0),
+                            // Inverse-square-like: half the irradiance at 0.1 H (about 15 cm
+                            // in a 1.5 m high view), 4% at the chart's far side; so the room
+                            // spans the cones' and the rods' ranges (Figure 8), instead of an
+                            // evenly lit 1 cd/m^2 that the cones see whole within minutes.
                             falloff: Falloff::Point {
                                 x: flame.0,
                                 y: flame.1,
-                                radius: 0.8,
+                                radius: 0.1,
                             },
-                            // The wax and the chart nearest the flame at about 1 cd/m^2.
+                            // The wax and the wall nearest the flame at about 1 cd/m^2.
                             timeline: Timeline::constant(1.2),
                         },
                     ],
