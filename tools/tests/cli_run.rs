@@ -9,7 +9,6 @@ mod common;
 
 use common::{mesopic, run};
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 /// A fresh, empty scratch folder per test.
 fn dir(name: &str) -> PathBuf {
@@ -32,35 +31,10 @@ fn run_json(args: &[&str]) -> (serde_json::Value, String) {
     (v, err)
 }
 
-/// ffprobe's width, height, frames read and r_frame_rate of a video's first stream.
+/// ffprobe's width, height, frames read and frame rate of a video (common::ffprobe).
 fn ffprobe(path: &Path) -> (u64, u64, u64, String) {
-    let out = Command::new("ffprobe")
-        .args([
-            "-v",
-            "error",
-            "-count_frames",
-            "-show_entries",
-            "stream=width,height,r_frame_rate,nb_read_frames",
-            "-of",
-            "json",
-        ])
-        .arg(path)
-        .output()
-        .unwrap_or_else(|e| panic!("ffprobe could not be started ({e}): install Debian's ffmpeg"));
-    assert!(
-        out.status.success(),
-        "ffprobe failed on {}: {}",
-        path.display(),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    let st = &v["streams"][0];
-    (
-        st["width"].as_u64().unwrap(),
-        st["height"].as_u64().unwrap(),
-        st["nb_read_frames"].as_str().unwrap().parse().unwrap(),
-        st["r_frame_rate"].as_str().unwrap().to_string(),
-    )
+    let (w, h, n, rate, _) = common::ffprobe(path);
+    (w, h, n, rate)
 }
 
 /// Records `frames` frames of the chart at 12.5 fps, 48x32, as fast as they render.

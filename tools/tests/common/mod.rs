@@ -3,7 +3,7 @@
 // Each test binary uses its own subset of these helpers.
 #![allow(dead_code)]
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::Command;
 
 /// The `mesopic` binary under test. When the tests themselves run under an emulator (CI runs
@@ -38,4 +38,50 @@ pub fn scratch_dir(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("mesopic-{name}-{}", std::process::id()));
     std::fs::create_dir_all(&d).unwrap();
     d
+}
+
+/// ffprobe's view of a video's first stream: width, height, frames read, r_frame_rate, and
+/// pixel format with colour range (`yuv444p/pc`: full range; older ffmpeg says `yuvj420p` for
+/// full-range 4:2:0, normalised here to `yuv420p/pc`).
+pub fn ffprobe(path: &Path) -> (u64, u64, u64, String, String) {
+    let out = Command::new("ffprobe")
+        .args([
+            "-v",
+            "error",
+            "-count_frames",
+            "-show_entries",
+            "stream=width,height,r_frame_rate,nb_read_frames,pix_fmt,color_range",
+            "-of",
+            "json",
+        ])
+        .arg(path)
+        .output()
+        .unwrap_or_else(|e| {
+            panic!(
+                "ffprobe could not be started ({e}): this test needs Debian's ffmpeg \
+                 (apt-get install -y ffmpeg)"
+            )
+        });
+    assert!(
+        out.status.success(),
+        "ffprobe failed on {}: {}",
+        path.display(),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let st = &v["streams"][0];
+    (
+        st["width"].as_u64().unwrap(),
+        st["height"].as_u64().unwrap(),
+        st["nb_read_frames"].as_str().unwrap().parse().unwrap(),
+        st["r_frame_rate"].as_str().unwrap().to_string(),
+        {
+            let pix = st["pix_fmt"].as_str().unwrap();
+            let range = st["color_range"].as_str().unwrap_or("unknown");
+            match pix.strip_prefix("yuvj") {
+                Some(rest) => format!("yuv{rest}/pc"),
+                None => format!("{pix}/{range}"),
+            }
+        },
+    )
 }
