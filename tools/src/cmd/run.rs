@@ -493,6 +493,7 @@ pub fn open_source(req: &SourceRequest) -> Result<OpenedSource, CmdError> {
                 pace_settable: false,
                 auto_limits,
                 metadata,
+                file: None,
             })
         }
         #[cfg(feature = "libcamera")]
@@ -528,6 +529,7 @@ pub fn open_source(req: &SourceRequest) -> Result<OpenedSource, CmdError> {
                 pace_settable: false,
                 auto_limits,
                 metadata,
+                file: None,
             })
         }
         #[cfg(feature = "aravis")]
