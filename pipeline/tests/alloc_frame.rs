@@ -201,7 +201,12 @@ fn allocations_over_frames(scene: &Scene, threads: usize) -> Count {
 
 fn main() {
     let strict = std::env::var_os("ALLOC_FRAME_STRICT").is_some();
-    let scene = Scene::new(1320, 736, 3);
+    // Under an emulator (CI's aarch64 run sets MESOPIC_TEST_RUNNER to qemu-user) 240 whole
+    // 1320x736 frames take a quarter of an hour; a quarter of the size has the same buffers,
+    // bands and pools, so the same allocations.
+    let emulated = std::env::var("MESOPIC_TEST_RUNNER").is_ok_and(|r| !r.trim().is_empty());
+    let (w, h) = if emulated { (320, 184) } else { (1320, 736) };
+    let scene = Scene::new(w, h, 3);
     let one = allocations_over_frames(&scene, 1);
     let two = allocations_over_frames(&scene, 2);
     for (threads, c) in [(1, &one), (2, &two)] {
