@@ -402,7 +402,9 @@ fn a_file_size_limit_is_a_clear_error_and_leaves_a_valid_file() {
     // ignored disposition survives exec.
     let out = Command::new("sh")
         .arg("-c")
-        .arg("trap '' XFSZ; ulimit -f 2048 && exec \"$0\" fsize_child_writes_until_the_limit --exact --nocapture --test-threads 1")
+        // Under an emulator (CI's aarch64 run) the child runs through it too:
+        // MESOPIC_TEST_RUNNER is inherited and split into words by the shell.
+        .arg("trap '' XFSZ; ulimit -f 2048 && exec ${MESOPIC_TEST_RUNNER} \"$0\" fsize_child_writes_until_the_limit --exact --nocapture --test-threads 1")
         .arg(&exe)
         .env("MESOPIC_FSIZE_CLIP", &clip)
         .output()
