@@ -457,25 +457,15 @@ pub fn open_source(req: &SourceRequest) -> Result<OpenedSource, CmdError> {
         #[cfg(feature = "v4l2")]
         SourceSpec::V4l2(text) => {
             use mesopic_platform::backends::v4l2::{V4l2Camera, V4l2Config};
-            use mesopic_platform::{ErrorKind, FrameSource as _, SourceError};
-            // cli.md: a bad source (no such device, a format the CFA cannot use) is exit 2,
-            // a device that fails or is lost exit 1.
-            let fail = |e: SourceError| match mesopic_platform::Error::kind(&e) {
-                ErrorKind::Other | ErrorKind::Unsupported => {
-                    usage(format!("--source {}: {e}", req.text))
-                }
-                _ => CmdError::Runtime(format!("--source {}: {e}", req.text)),
-            };
+            use mesopic_platform::{FrameSource as _, SourceError};
+            let fail = |e: SourceError| camera_error(&req.text, e);
             // The options' errors name the source themselves.
             let cfg = V4l2Config::parse(text).map_err(|e| usage(format!("--source {e}")))?;
             let mut cam = V4l2Camera::open(&cfg).map_err(fail)?;
             if let BracketChoice::Fixed(b) = req.bracket {
                 cam.set_bracket(&b).map_err(fail)?;
-            } else if req.bracket == BracketChoice::Oracle {
-                return Err(usage(
-                    "--bracket oracle is the virtual camera's; use auto".into(),
-                ));
             }
+            refuse_oracle(&req.bracket)?;
             let fps = cam.nominal_fps().unwrap_or(req.fps);
             let auto_limits = (req.bracket == BracketChoice::Auto)
                 .then(|| cam.exposure_range())
@@ -499,22 +489,14 @@ pub fn open_source(req: &SourceRequest) -> Result<OpenedSource, CmdError> {
         #[cfg(feature = "libcamera")]
         SourceSpec::Libcamera(text) => {
             use mesopic_platform::backends::libcamera::{LibcameraCamera, LibcameraConfig};
-            use mesopic_platform::{ErrorKind, FrameSource as _, SourceError};
-            let fail = |e: SourceError| match mesopic_platform::Error::kind(&e) {
-                ErrorKind::Other | ErrorKind::Unsupported => {
-                    usage(format!("--source {}: {e}", req.text))
-                }
-                _ => CmdError::Runtime(format!("--source {}: {e}", req.text)),
-            };
+            use mesopic_platform::{FrameSource as _, SourceError};
+            let fail = |e: SourceError| camera_error(&req.text, e);
             let cfg = LibcameraConfig::parse(text).map_err(|e| usage(format!("--source {e}")))?;
             let mut cam = LibcameraCamera::open(&cfg).map_err(fail)?;
             if let BracketChoice::Fixed(b) = req.bracket {
                 cam.set_bracket(&b).map_err(fail)?;
-            } else if req.bracket == BracketChoice::Oracle {
-                return Err(usage(
-                    "--bracket oracle is the virtual camera's; use auto".into(),
-                ));
             }
+            refuse_oracle(&req.bracket)?;
             let auto_limits = (req.bracket == BracketChoice::Auto).then(|| cam.exposure_range());
             metadata.insert(
                 "fourcc".to_string(),
@@ -535,23 +517,13 @@ pub fn open_source(req: &SourceRequest) -> Result<OpenedSource, CmdError> {
         #[cfg(feature = "aravis")]
         SourceSpec::Aravis(text) => {
             use mesopic_platform::backends::aravis::{AravisCamera, AravisConfig};
-            use mesopic_platform::{ErrorKind, SourceError};
-            // cli.md: a bad source (bad options, a format the CFA cannot use) is exit 2; a
-            // camera that does not answer or is lost, exit 1.
-            let fail = |e: SourceError| match mesopic_platform::Error::kind(&e) {
-                ErrorKind::Other | ErrorKind::Unsupported => {
-                    usage(format!("--source {}: {e}", req.text))
-                }
-                _ => CmdError::Runtime(format!("--source {}: {e}", req.text)),
-            };
+            use mesopic_platform::SourceError;
+            let fail = |e: SourceError| camera_error(&req.text, e);
             let mut config = AravisConfig::parse(text).map_err(fail)?;
             if let BracketChoice::Fixed(b) = req.bracket {
                 config.bracket = b;
-            } else if req.bracket == BracketChoice::Oracle {
-                return Err(usage(
-                    "--bracket oracle is the virtual camera's; use auto".into(),
-                ));
             }
+            refuse_oracle(&req.bracket)?;
             let cam = AravisCamera::open(config).map_err(fail)?;
             let auto_limits = (req.bracket == BracketChoice::Auto).then(|| cam.exposure_range());
             metadata.insert(
@@ -571,6 +543,31 @@ pub fn open_source(req: &SourceRequest) -> Result<OpenedSource, CmdError> {
             })
         }
     }
+}
+
+/// A camera backend's error with the exit code cli.md gives it: a bad source (no such device,
+/// bad options, a format the CFA cannot use) is exit 2; a camera that fails, does not answer
+/// or is lost, exit 1.
+#[cfg(any(feature = "v4l2", feature = "libcamera", feature = "aravis"))]
+fn camera_error(source: &str, e: mesopic_platform::SourceError) -> CmdError {
+    use mesopic_platform::ErrorKind;
+    match mesopic_platform::Error::kind(&e) {
+        ErrorKind::Other | ErrorKind::Unsupported => {
+            CmdError::Usage(format!("--source {source}: {e}"))
+        }
+        _ => CmdError::Runtime(format!("--source {source}: {e}")),
+    }
+}
+
+/// `--bracket oracle` follows the virtual camera's known scene: no real camera has one.
+#[cfg(any(feature = "v4l2", feature = "libcamera", feature = "aravis"))]
+fn refuse_oracle(bracket: &BracketChoice) -> Result<(), CmdError> {
+    if *bracket == BracketChoice::Oracle {
+        return Err(CmdError::Usage(
+            "--bracket oracle is the virtual camera's; use auto".into(),
+        ));
+    }
+    Ok(())
 }
 
 // ============================ End of source opening ============================
