@@ -8,8 +8,11 @@
 //!
 //! Every buffer is made in [`Pipeline::new`] from the geometry, the CFA tile and plain
 //! calibration structs ([`SensorParams`], [`DisplayParams`]); with `threads = 1` a frame
-//! allocates nothing (`tests/alloc_pipeline.rs` counts). With more threads the pipeline owns a
-//! rayon pool for the merge and render bands (the demosaicer owns its own).
+//! allocates nothing (`tests/alloc_pipeline.rs` counts). With more threads the pipeline owns
+//! one rayon pool for every stage's bands. Each call from outside the pool hands it one job
+//! (rayon's injector queue allocates a block every 63 jobs, so about one allocation per 63
+//! frames); a caller that runs its frame loop inside [`Pipeline::install`] hands it none, and
+//! then a frame allocates nothing with any number of threads (`tests/alloc_frame.rs`).
 //!
 //! Clocks. Model time comes only from the frames' timestamps. Stage timings in the
 //! [`FrameReport`] use `std::time::Instant` when `measure_stages` is set: that is measurement
@@ -26,6 +29,7 @@ use crate::isa::Isa;
 use crate::model::adaptation::{
     AdaptationParams, AdaptationReport, AdaptationState, Class, GoalHistogram, Thresholds,
 };
+use crate::model::goal_stats::GoalCounter;
 use crate::planes::{Plane, Rgbp};
 use crate::radiance::{ExposureWindow, HdrMerger, Response};
 use crate::render::{DisplayParams, Output, RenderSettings, Renderer, View};
@@ -67,7 +71,8 @@ pub struct PipelineSettings {
     pub start: StartState,
     /// Time the stages with `Instant` (see the module docs).
     pub measure_stages: bool,
-    /// Instruction set of every stage that can choose one (demosaic, merge), overriding
+    /// Instruction set of every stage that can choose one (demosaic, merge, statistics,
+    /// render), overriding
     /// `demosaic.isa`; `None` keeps each stage's own (detected) choice. `mesopic bench --isa`.
     pub isa: Option<Isa>,
 }
@@ -138,10 +143,12 @@ pub struct Pipeline {
     mask: Plane<u8>,
     cones: GoalHistogram,
     rods: GoalHistogram,
+    counter: GoalCounter,
     state: Option<AdaptationState>,
     last_timestamp_s: Option<f64>,
     renderer: Renderer,
-    pool: Option<rayon::ThreadPool>,
+    /// Shared (`Arc`) so that [`Pipeline::install`] can enter it while lending `self`.
+    pool: Option<std::sync::Arc<rayon::ThreadPool>>,
     last_demosaic_us: f64,
 }
 
@@ -175,7 +182,7 @@ impl Pipeline {
         sensor.response.validate()?;
         sensor.color.validate()?;
         settings.adaptation.validate()?;
-        let demosaicer = Demosaicer::new(
+        let demosaicer = Demosaicer::in_caller_pool(
             width,
             height,
             cfa,
@@ -195,11 +202,20 @@ impl Pipeline {
                     .num_threads(threads)
                     .thread_name(|i| format!("mesopic-pipeline-{i}"))
                     .build()
+                    .map(std::sync::Arc::new)
                     .map_err(|e| PipelineError::value("threads", e.to_string()))?,
             )
         } else {
             None
         };
+        let cones = GoalHistogram::new(&settings.adaptation, Class::Cones)?;
+        let rods = GoalHistogram::new(&settings.adaptation, Class::Rods)?;
+        let mut counter = GoalCounter::new(width, height, threads, &cones, &rods)?;
+        let mut renderer = Renderer::new(width, height, display, render)?;
+        if let Some(isa) = settings.isa {
+            counter = counter.with_isa(isa)?;
+            renderer.set_isa(isa)?;
+        }
         Ok(Pipeline {
             width,
             height,
@@ -214,11 +230,12 @@ impl Pipeline {
             lmsr: Rgbp::new(width, height),
             y: Plane::new(width, height),
             mask: Plane::new(width, height),
-            cones: GoalHistogram::new(&settings.adaptation, Class::Cones)?,
-            rods: GoalHistogram::new(&settings.adaptation, Class::Rods)?,
+            cones,
+            rods,
+            counter,
             state: None,
             last_timestamp_s: None,
-            renderer: Renderer::new(width, height, display, render)?,
+            renderer,
             pool,
             settings: PipelineSettings { render, ..settings },
             last_demosaic_us: 0.0,
@@ -291,10 +308,33 @@ impl Pipeline {
         }
         meta.validate()?;
         let t = self.settings.measure_stages.then(Instant::now);
-        self.demosaicer.0.process(raw, &mut self.spare)?;
+        match self.foreign_pool() {
+            Some(pool) => pool.install(|| self.demosaicer.0.process(raw, &mut self.spare))?,
+            None => self.demosaicer.0.process(raw, &mut self.spare)?,
+        }
         self.window.push_swap(&mut self.spare, *meta)?;
         self.last_demosaic_us = us(t);
         Ok(())
+    }
+
+    /// The pool, when there is one and this thread is not one of its workers (a call from
+    /// here must enter it); `None` when the stages can run their bands right here.
+    fn foreign_pool(&self) -> Option<std::sync::Arc<rayon::ThreadPool>> {
+        self.pool
+            .as_ref()
+            .filter(|p| p.current_thread_index().is_none())
+            .cloned()
+    }
+
+    /// Runs `f` on one of the pipeline's pool threads (on this thread when `threads == 1`).
+    /// Every [`Pipeline::process`] inside `f` then starts its bands without handing the pool
+    /// a job from outside, which is what allocates (see the module docs): run a whole frame
+    /// loop inside this to allocate nothing per frame with several threads.
+    pub fn install<R: Send>(&mut self, f: impl FnOnce(&mut Pipeline) -> R + Send) -> R {
+        match self.foreign_pool() {
+            Some(pool) => pool.install(|| f(self)),
+            None => f(self),
+        }
     }
 
     /// Merges the window, updates the goal and the viewer's state from the newest exposure's
@@ -317,12 +357,8 @@ impl Pipeline {
                 ),
             ));
         }
-        match self.pool.take() {
-            Some(pool) => {
-                let r = pool.install(|| self.render_inner(&meta, out));
-                self.pool = Some(pool);
-                r
-            }
+        match self.foreign_pool() {
+            Some(pool) => pool.install(|| self.render_inner(&meta, out)),
             None => self.render_inner(&meta, out),
         }
     }
@@ -334,8 +370,11 @@ impl Pipeline {
         meta: &FrameMeta,
         out: &mut [u8],
     ) -> Result<FrameReport, PipelineError> {
-        self.push_exposure(raw, meta)?;
-        self.render(out)
+        // One entry into the pool for both halves of the frame.
+        self.install(|p| {
+            p.push_exposure(raw, meta)?;
+            p.render(out)
+        })
     }
 
     /// Merges the window into relative RGBP radiance (for `--dump-rgbp`; not on the per-frame
@@ -370,18 +409,13 @@ impl Pipeline {
         let merge_us = us(t);
 
         let t = timed.then(Instant::now);
-        self.cones.reset();
-        self.rods.reset();
-        let r_plane = self.lmsr.planes[3].data();
-        for ((&yv, &rv), &m) in self.y.data().iter().zip(r_plane).zip(self.mask.data()) {
-            if m != 0 {
-                self.cones.add_saturated();
-                self.rods.add_saturated();
-            } else {
-                self.cones.add(yv);
-                self.rods.add(rv);
-            }
-        }
+        self.counter.count(
+            &self.y,
+            &self.lmsr.planes[3],
+            &self.mask,
+            &mut self.cones,
+            &mut self.rods,
+        )?;
         let stats_us = us(t);
         let t = timed.then(Instant::now);
         let goal = Thresholds {

@@ -9,17 +9,14 @@
 //! Cargo.toml): the harness's own threads allocate (its "running for over 60 seconds"
 //! notice did, inside the counted window). Nothing is printed while counting.
 //!
-//! One thread: exactly 0 allocations. Two threads: rayon allocates by itself, and the test
-//! says so instead of hiding it. Every `ThreadPool::install` called from outside the pool
-//! injects one job into the pool's global queue (`Registry::inject` -> crossbeam-deque
-//! `Injector::push`), and that queue is a linked list of 63-slot blocks: every 63rd injected
-//! job allocates a new block (~1 KiB; the old one is freed). The pipeline injects two jobs a
-//! frame (the demosaicer's pool, the render pool), so 100 frames cost 3 or 4 blocks. The
-//! two-thread check therefore asserts that every allocation is such a block (by its
-//! backtrace) and that there are at most one per 63 injected jobs (plus one per pool for the
-//! block boundary); any other allocation fails. `ALLOC_FRAME_STRICT=1` asserts exactly 0 on
-//! two threads too (it fails until the pipeline runs its frames without injecting: one shared
-//! pool with the caller's loop on a pool thread).
+//! One thread: exactly 0 allocations. Two threads, with the frame loop inside
+//! `Pipeline::install` (on a pool thread, as `mesopic bench` runs it): exactly 0 too. Two
+//! threads with the loop on an outside thread: each `Pipeline::process` enters the pipeline's
+//! one pool once, which injects a job into its global queue (`Registry::inject` ->
+//! crossbeam-deque `Injector::push`), and that queue is a linked list of 63-slot blocks: every
+//! 63rd injected job allocates a new block (~1 KiB; the old one is freed). So that run asserts
+//! that every allocation is such a block (by its backtrace) and that there are at most one per
+//! 63 frames (plus one for the block boundary); any other allocation fails.
 //!
 //! The global allocator is the project's [`CountingAllocator`] with a tracer around it: while
 //! armed, each counted allocation also records its backtrace (the tracer's own allocations go
@@ -156,11 +153,11 @@ const FRAMES: u64 = 100;
 /// Warm-up frames: fill the 3-exposure window, start the pools' threads, let rayon's queues
 /// and deques reach their steady size.
 const WARM_UP: u64 = 20;
-/// Jobs the pipeline injects into rayon pools per frame at 2 threads: one `install` into the
-/// demosaicer's pool, one into the render pool.
-const INJECTED_PER_FRAME: u64 = 2;
-/// Pools injected into (each has its own 63-slot block sequence).
-const POOLS: u64 = 2;
+/// Jobs the pipeline injects into its pool per frame at 2 threads, called from outside the
+/// pool: one `install` (both halves of `Pipeline::process`).
+const INJECTED_PER_FRAME: u64 = 1;
+/// Pools injected into (each has its own 63-slot block sequence): the pipeline's one.
+const POOLS: u64 = 1;
 /// Jobs per crossbeam-deque `Injector` block (its `BLOCK_CAP`, `LAP - 1` = 63).
 const INJECTOR_BLOCK_JOBS: u64 = 63;
 
@@ -172,24 +169,34 @@ struct Count {
     kappa: f64,
 }
 
-fn allocations_over_frames(scene: &Scene, threads: usize) -> Count {
+/// Counts [`FRAMES`] frames after the warm-up; `inside` runs the whole loop inside
+/// `Pipeline::install`.
+fn allocations_over_frames(scene: &Scene, threads: usize, inside: bool) -> Count {
     let mut p = scene.pipeline(threads);
     let mut out = vec![0u8; 3 * scene.width * scene.height];
-    let mut kappa = 0.0;
-    for i in 0..WARM_UP {
-        p.process(&scene.view(i), &scene.meta(i), &mut out).unwrap();
-    }
-    let _ = take_traces();
-    ARMED.store(true, Ordering::Relaxed);
-    let before = allocations();
-    for i in WARM_UP..WARM_UP + FRAMES {
-        kappa = p
-            .process(&scene.view(i), &scene.meta(i), &mut out)
-            .unwrap()
-            .kappa_mean;
-    }
-    let n = allocations() - before;
-    ARMED.store(false, Ordering::Relaxed);
+    let frames = |p: &mut mesopic_pipeline::pipeline::Pipeline, out: &mut [u8]| {
+        let mut kappa = 0.0;
+        for i in 0..WARM_UP {
+            p.process(&scene.view(i), &scene.meta(i), out).unwrap();
+        }
+        let _ = take_traces();
+        ARMED.store(true, Ordering::Relaxed);
+        let before = allocations();
+        for i in WARM_UP..WARM_UP + FRAMES {
+            kappa = p
+                .process(&scene.view(i), &scene.meta(i), out)
+                .unwrap()
+                .kappa_mean;
+        }
+        let n = allocations() - before;
+        ARMED.store(false, Ordering::Relaxed);
+        (n, kappa)
+    };
+    let (n, kappa) = if inside {
+        p.install(|p| frames(p, &mut out))
+    } else {
+        frames(&mut p, &mut out)
+    };
     // The output is used (and not black), so the frames cannot be optimised away.
     assert!(out.iter().any(|&v| v > 0));
     Count {
@@ -200,47 +207,47 @@ fn allocations_over_frames(scene: &Scene, threads: usize) -> Count {
 }
 
 fn main() {
-    let strict = std::env::var_os("ALLOC_FRAME_STRICT").is_some();
     // Under an emulator (CI's aarch64 run sets MESOPIC_TEST_RUNNER to qemu-user) 240 whole
     // 1320x736 frames take a quarter of an hour; a quarter of the size has the same buffers,
     // bands and pools, so the same allocations.
     let emulated = std::env::var("MESOPIC_TEST_RUNNER").is_ok_and(|r| !r.trim().is_empty());
     let (w, h) = if emulated { (320, 184) } else { (1320, 736) };
     let scene = Scene::new(w, h, 3);
-    let one = allocations_over_frames(&scene, 1);
-    let two = allocations_over_frames(&scene, 2);
-    for (threads, c) in [(1, &one), (2, &two)] {
+    let one = allocations_over_frames(&scene, 1, false);
+    let inside = allocations_over_frames(&scene, 2, true);
+    let two = allocations_over_frames(&scene, 2, false);
+    for (what, c) in [
+        ("threads 1", &one),
+        ("threads 2, loop inside install", &inside),
+        ("threads 2, loop outside", &two),
+    ] {
         println!(
-            "alloc_frame: threads {threads}: {} allocations in {FRAMES} frames after {WARM_UP} \
+            "alloc_frame: {what}: {} allocations in {FRAMES} frames after {WARM_UP} \
              warm-up, kappa {:.3}",
             c.allocations, c.kappa
         );
         // The viewer is still adapting from daylight: the second rendering really ran.
-        assert!(c.kappa < 0.999, "threads {threads}: kappa {}", c.kappa);
+        assert!(c.kappa < 0.999, "{what}: kappa {}", c.kappa);
     }
-    assert_eq!(
-        one.allocations,
-        0,
-        "threads 1: {} allocations in {FRAMES} whole frames after warm-up; where:\n{}",
-        one.allocations,
-        show(&one.traces)
-    );
+    for (what, c) in [
+        ("threads 1", &one),
+        ("threads 2, loop inside install", &inside),
+    ] {
+        assert_eq!(
+            c.allocations,
+            0,
+            "{what}: {} allocations in {FRAMES} whole frames after warm-up; where:\n{}",
+            c.allocations,
+            show(&c.traces)
+        );
+    }
     let blocks = two.traces.iter().filter(|t| is_injector_block(t)).count() as u64;
     let others = two.allocations - blocks.min(two.allocations);
     println!(
-        "alloc_frame: threads 2: {blocks} of {} are rayon Injector blocks (Registry::inject -> \
-         crossbeam-deque Injector::push), {others} other",
+        "alloc_frame: threads 2, loop outside: {blocks} of {} are rayon Injector blocks \
+         (Registry::inject -> crossbeam-deque Injector::push), {others} other",
         two.allocations
     );
-    if strict {
-        assert_eq!(
-            two.allocations,
-            0,
-            "threads 2 (strict): {} allocations; where:\n{}",
-            two.allocations,
-            show(&two.traces)
-        );
-    }
     assert_eq!(
         others,
         0,
@@ -252,7 +259,7 @@ fn main() {
         blocks <= bound,
         "threads 2: {blocks} injector blocks in {FRAMES} frames, more than one per \
          {INJECTOR_BLOCK_JOBS} injected jobs ({bound}): the pipeline injects more jobs than \
-         its {INJECTED_PER_FRAME} installs a frame"
+         its {INJECTED_PER_FRAME} install a frame"
     );
     println!("alloc_frame: ok");
 }

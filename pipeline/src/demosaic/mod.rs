@@ -149,6 +149,28 @@ impl Demosaicer {
         cfa: CfaTile,
         config: DemosaicConfig,
     ) -> Result<Demosaicer, PipelineError> {
+        Demosaicer::build(width, height, cfa, config, true)
+    }
+
+    /// A demosaicer without a pool of its own: with `threads > 1` its bands run in whatever
+    /// rayon pool [`Demosaicer::process`] is called from (the [`crate::pipeline::Pipeline`]'s, so the
+    /// whole frame uses one pool and one job injection).
+    pub(crate) fn in_caller_pool(
+        width: usize,
+        height: usize,
+        cfa: CfaTile,
+        config: DemosaicConfig,
+    ) -> Result<Demosaicer, PipelineError> {
+        Demosaicer::build(width, height, cfa, config, false)
+    }
+
+    fn build(
+        width: usize,
+        height: usize,
+        cfa: CfaTile,
+        config: DemosaicConfig,
+        own_pool: bool,
+    ) -> Result<Demosaicer, PipelineError> {
         let n = cfa.size();
         if width == 0 || height == 0 {
             return Err(PipelineError::geometry(
@@ -187,7 +209,7 @@ impl Demosaicer {
                 p_c_low: vec![0; band_rows * width],
             })
             .collect();
-        let pool = if threads > 1 {
+        let pool = if threads > 1 && own_pool {
             Some(
                 rayon::ThreadPoolBuilder::new()
                     .num_threads(threads)
@@ -248,12 +270,13 @@ impl Demosaicer {
                 ),
             ));
         }
+        let parallel = self.config.threads > 1;
         match self.pool.take() {
             Some(pool) => {
                 pool.install(|| self.run(mosaic, out, true));
                 self.pool = Some(pool);
             }
-            None => self.run(mosaic, out, false),
+            None => self.run(mosaic, out, parallel),
         }
         Ok(())
     }

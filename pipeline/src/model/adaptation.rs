@@ -448,6 +448,82 @@ pub struct GoalHistogram {
     saturated: u64,
 }
 
+/// `log10(x)` for positive normal `x`, absolute error below 1e-5 decades: the exponent plus
+/// a degree-5 polynomial of the mantissa (a least-squares fit of log2(1 + t) on Chebyshev
+/// nodes of [0, 1], error 1.5e-5 in log2, plus the f32 rounding of exponent + fraction near
+/// 2^±126). No division, no select: the cheapest log that bins
+/// values into 0.01-decade bins without visible error (0.1% of a bin), for the goal
+/// histograms' two values per sampled pixel. Not monotonic across an octave boundary by up to
+/// 1e-5 decades, which a histogram cannot notice.
+#[inline(always)]
+pub fn log10_for_bins(x: f32) -> f32 {
+    // The fit's coefficients, lowest degree first (numpy lstsq, 2000 Chebyshev nodes).
+    const C: [f32; 6] = [
+        1.435_410_6e-5,
+        1.441_592_7,
+        -0.707_256_4,
+        0.411_566_8,
+        -0.189_836_4,
+        0.043_929_57,
+    ];
+    let bits = x.to_bits();
+    let e = ((bits >> 23) & 0xff) as i32 - 127;
+    let t = f32::from_bits((bits & 0x007f_ffff) | 0x3f80_0000) - 1.0;
+    let p = C[0] + t * (C[1] + t * (C[2] + t * (C[3] + t * (C[4] + t * C[5]))));
+    (e as f32 + p) * std::f32::consts::LOG10_2
+}
+
+/// The bin of a pixel value in a [`GoalHistogram`] (from [`GoalHistogram::binner`]):
+/// `Copy`, branch-free, so a loop over it vectorises. Index `saturated` and `zeros` (just past
+/// the last bin) stand for the pixels left out of the count.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Binner {
+    lo_log10: f32,
+    inv_bin: f32,
+    last: f32,
+    /// Index of the saturated pixels (the bin count).
+    pub saturated: u32,
+    /// Index of the zero, negative and NaN pixels (the bin count + 1).
+    pub zeros: u32,
+}
+
+impl Binner {
+    /// The index of `v` (`saturated` when the mask says so or `v` is +inf; `zeros` for zero,
+    /// negative and NaN values; else the bin of log10(v), the end bins taking the values
+    /// outside the range).
+    ///
+    /// In f32, with [`log10_for_bins`] (error below 1e-5 decades, 0.1% of a 0.01-decade
+    /// bin) instead of libm's f64 log10, which was half of the whole frame's instructions
+    /// (docs/perf.md, callgrind). The position's own rounding (lg - lo is at most ~20, an f32
+    /// ulp of 2e-6, times 100 bins per decade) moves a bin edge by 2e-4 of a bin. Subnormals,
+    /// which the fast log does not handle, sit far below every class's working range: bin 0.
+    #[inline(always)]
+    pub fn index(&self, v: f32, saturated: bool) -> u32 {
+        // Every select on f32 and one conversion at the end: mixed integer and float selects
+        // kept LLVM from vectorising a loop over this. The left-out indices are small
+        // integers, exact in f32.
+        let (sat, zeros) = (self.saturated as f32, self.zeros as f32);
+        // NaN fails both compares.
+        let ok = v > 0.0 && v < f32::INFINITY;
+        let x = if v > f32::MIN_POSITIVE {
+            v
+        } else {
+            f32::MIN_POSITIVE
+        };
+        let x = if ok { x } else { 1.0 };
+        let pos = (log10_for_bins(x) - self.lo_log10) * self.inv_bin;
+        let pos = if pos > 0.0 { pos } else { 0.0 };
+        let pos = if pos < self.last { pos } else { self.last };
+        let left_out = if v == f32::INFINITY { sat } else { zeros };
+        let i = if ok { pos } else { left_out };
+        let i = if saturated { sat } else { i };
+        // SAFETY: `i` is finite and in [0, last + 2] (every branch above is clamped or a small
+        // integer), so it fits an i32. The checked `as` cast (saturating, NaN to 0) did not
+        // vectorise: LLVM expanded it to a scalar compare and convert per lane.
+        unsafe { i.to_int_unchecked::<i32>() as u32 }
+    }
+}
+
 impl GoalHistogram {
     /// A histogram for `class` with `params`' range, rho and bin width.
     pub fn new(params: &AdaptationParams, class: Class) -> Result<Self, PipelineError> {
@@ -497,24 +573,52 @@ impl GoalHistogram {
     /// left out (counted as zeros); +inf counts as saturated.
     #[inline]
     pub fn add(&mut self, v: f32) {
-        if v.is_nan() || v <= 0.0 {
+        let b = self.binner();
+        let i = b.index(v, false) as usize;
+        if i == b.zeros as usize {
             self.zeros += 1;
-            return;
-        }
-        if v == f32::INFINITY {
+        } else if i == b.saturated as usize {
             self.saturated += 1;
-            return;
+        } else {
+            self.bins[i] += 1;
+            self.counted += 1;
         }
-        // The fast f32 log10 (error below 1e-7 decades, 1e-5 of a 0.01-decade bin) instead of
-        // libm's f64 one: this runs twice per pixel per frame, and the exact log was half
-        // of the whole frame's instructions (docs/perf.md, callgrind). Subnormals, which the
-        // fast log does not handle, sit far below every class's working range: bin 0.
-        let lg = crate::render::fastmath::log10(v.max(f32::MIN_POSITIVE));
-        let pos = (f64::from(lg) - self.lo_log10) * self.inv_bin;
-        // The float-to-int cast saturates: negative positions land in bin 0.
-        let i = (pos as usize).min(self.bins.len() - 1);
-        self.bins[i] += 1;
-        self.counted += 1;
+    }
+
+    /// How this histogram bins a value: the per-pixel rule shared by [`GoalHistogram::add`]
+    /// and the frame counter of [`super::goal_stats`], so both give the same bins.
+    pub fn binner(&self) -> Binner {
+        let n = self.bins.len();
+        Binner {
+            lo_log10: self.lo_log10 as f32,
+            inv_bin: self.inv_bin as f32,
+            last: (n - 1) as f32,
+            saturated: n as u32,
+            zeros: n as u32 + 1,
+        }
+    }
+
+    /// Adds counts made elsewhere with [`GoalHistogram::binner`]'s indices: `counts` has
+    /// `bins + 2` entries (the bins, then the saturated and the zero pixels).
+    pub fn add_counts(&mut self, counts: &[u32]) -> Result<(), PipelineError> {
+        let n = self.bins.len();
+        if counts.len() != n + 2 {
+            return Err(PipelineError::geometry(
+                "goal histogram counts",
+                format!(
+                    "{} entries; this histogram takes {} bins + 2",
+                    counts.len(),
+                    n
+                ),
+            ));
+        }
+        for (b, &c) in self.bins.iter_mut().zip(&counts[..n]) {
+            *b += c;
+            self.counted += u64::from(c);
+        }
+        self.saturated += u64::from(counts[n]);
+        self.zeros += u64::from(counts[n + 1]);
+        Ok(())
     }
 
     /// Notes a saturated pixel (left out of the count).
@@ -620,6 +724,21 @@ mod tests {
     use super::*;
 
     const FPS: f64 = 30.0;
+
+    #[test]
+    fn the_binning_log_is_within_its_bound() {
+        // Every octave from 1e-37 to 1e38, 4000 points each, and the octave edges.
+        let mut worst = 0f64;
+        for e in -122..126 {
+            for k in 0..=4000 {
+                let x = 2f64.powi(e) * (1.0 + k as f64 / 4000.0);
+                let x32 = x as f32;
+                let d = (f64::from(log10_for_bins(x32)) - f64::from(x32).log10()).abs();
+                worst = worst.max(d);
+            }
+        }
+        assert!(worst < 1e-5, "{worst}");
+    }
 
     fn p() -> AdaptationParams {
         AdaptationParams::default()

@@ -4,11 +4,13 @@
 //! - [`purkinje`]: the rod-induced LMS shift of Appendix 1 (Eq. 27-32) with rod saturation;
 //! - [`adaptation`]: the viewer's thresholds, the goal histogram (Eq. 17-19) and the time step
 //!   (Eq. 12-16, 20);
+//! - [`goal_stats`]: the goal histograms of a whole frame, sampled, vectorised and banded;
 //! - [`scaling`]: the scaling functions `s-` and `s+` (Eq. 21-24).
 //!
 //! Where these read the paper differently from `model.md`, `docs/model.md` says so and why.
 
 pub mod adaptation;
+pub mod goal_stats;
 pub mod pupil;
 pub mod purkinje;
 pub mod scaling;

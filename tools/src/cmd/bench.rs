@@ -383,66 +383,93 @@ fn run_once(
         .map(|b| b.view())
         .collect::<Result<_, _>>()
         .map_err(|e| CmdError::Runtime(format!("bench frame: {e}")))?;
-    let mut out = vec![0u8; 3 * w * h];
-    let mut stages: [Vec<f64>; 5] = std::array::from_fn(|_| Vec::with_capacity(spec.frames));
-    let mut total = Vec::with_capacity(spec.frames);
-    let mut main_cpu = Vec::with_capacity(spec.frames);
-    let mut unattributed = Vec::with_capacity(spec.frames);
-    // Frames are `1 / SENSOR_FPS` apart on the sensor's clock.
-    let interval_ns = (1e9 / SENSOR_FPS).round() as u64;
-    let mut step = |i: usize| -> Result<(FrameReport, f64, Option<f64>), CmdError> {
-        let k = i % n;
-        let meta = FrameMeta {
-            sequence: i as u64,
-            timestamp_ns: i as u64 * interval_ns,
-            ..frames.metas[k]
+    // The whole loop runs on one of the pipeline's pool threads (`Pipeline::install`): the
+    // frames then enter the pool without injecting a job from outside, which is what
+    // allocates with several threads (pipeline/src/pipeline.rs), as a live loop would run.
+    let timed = p.install(|p| -> Result<_, CmdError> {
+        let mut out = vec![0u8; 3 * w * h];
+        let mut stages: [Vec<f64>; 5] = std::array::from_fn(|_| Vec::with_capacity(spec.frames));
+        let mut total = Vec::with_capacity(spec.frames);
+        let mut main_cpu = Vec::with_capacity(spec.frames);
+        let mut unattributed = Vec::with_capacity(spec.frames);
+        // Frames are `1 / SENSOR_FPS` apart on the sensor's clock.
+        let interval_ns = (1e9 / SENSOR_FPS).round() as u64;
+        let mut step = |i: usize| -> Result<(FrameReport, f64, Option<f64>), CmdError> {
+            let k = i % n;
+            let meta = FrameMeta {
+                sequence: i as u64,
+                timestamp_ns: i as u64 * interval_ns,
+                ..frames.metas[k]
+            };
+            let c = cpu_clock::ns(cpu_clock::THREAD);
+            let t = Instant::now();
+            let rep = p
+                .process(&views[k], &meta, &mut out)
+                .map_err(|e| CmdError::Runtime(format!("frame {i}: {e}")))?;
+            let wall = t.elapsed().as_secs_f64() * 1e6;
+            let c = c
+                .zip(cpu_clock::ns(cpu_clock::THREAD))
+                .map(|(a, b)| b.saturating_sub(a) as f64 * 1e-3);
+            Ok((rep, wall, c))
         };
-        let c = cpu_clock::ns(cpu_clock::THREAD);
-        let t = Instant::now();
-        let rep = p
-            .process(&views[k], &meta, &mut out)
-            .map_err(|e| CmdError::Runtime(format!("frame {i}: {e}")))?;
-        let wall = t.elapsed().as_secs_f64() * 1e6;
-        let c = c
-            .zip(cpu_clock::ns(cpu_clock::THREAD))
-            .map(|(a, b)| b.saturating_sub(a) as f64 * 1e-3);
-        Ok((rep, wall, c))
-    };
-    for i in 0..spec.warm_up {
-        step(i)?;
-    }
-    let pipeline_rss_mib = rss0.zip(status_mib("VmRSS:")).map(|(a, b)| b - a);
-    let mut both = 0;
-    let cpu0 = cpu_clock::ns(cpu_clock::PROCESS);
-    let allocs = allocations();
-    let started = Instant::now();
-    for i in spec.warm_up..spec.warm_up + spec.frames {
-        let (rep, us, c) = step(i)?;
-        if let Some(c) = c {
-            main_cpu.push(c);
+        for i in 0..spec.warm_up {
+            step(i)?;
         }
-        let t = rep.timings;
-        for (s, v) in stages.iter_mut().zip([
-            t.demosaic_us,
-            t.merge_us,
-            t.stats_us,
-            t.adapt_us,
-            t.render_us,
-        ]) {
-            s.push(v);
+        let pipeline_rss_mib = rss0.zip(status_mib("VmRSS:")).map(|(a, b)| b - a);
+        let mut both = 0;
+        let cpu0 = cpu_clock::ns(cpu_clock::PROCESS);
+        let allocs = allocations();
+        let started = Instant::now();
+        for i in spec.warm_up..spec.warm_up + spec.frames {
+            let (rep, us, c) = step(i)?;
+            if let Some(c) = c {
+                main_cpu.push(c);
+            }
+            let t = rep.timings;
+            for (s, v) in stages.iter_mut().zip([
+                t.demosaic_us,
+                t.merge_us,
+                t.stats_us,
+                t.adapt_us,
+                t.render_us,
+            ]) {
+                s.push(v);
+            }
+            total.push(us);
+            unattributed
+                .push(us - (t.demosaic_us + t.merge_us + t.stats_us + t.adapt_us + t.render_us));
+            if rep.state != rep.goal {
+                both += 1;
+            }
         }
-        total.push(us);
-        unattributed
-            .push(us - (t.demosaic_us + t.merge_us + t.stats_us + t.adapt_us + t.render_us));
-        if rep.state != rep.goal {
-            both += 1;
-        }
-    }
-    let loop_s = started.elapsed().as_secs_f64();
-    let allocations = allocations() - allocs;
-    let cpu_ns = cpu0
-        .zip(cpu_clock::ns(cpu_clock::PROCESS))
-        .map(|(a, b)| b.saturating_sub(a));
+        let loop_s = started.elapsed().as_secs_f64();
+        let allocations = allocations() - allocs;
+        let cpu_ns = cpu0
+            .zip(cpu_clock::ns(cpu_clock::PROCESS))
+            .map(|(a, b)| b.saturating_sub(a));
+        Ok((
+            stages,
+            total,
+            unattributed,
+            loop_s,
+            cpu_ns,
+            main_cpu,
+            allocations,
+            both,
+            pipeline_rss_mib,
+        ))
+    })?;
+    let (
+        stages,
+        total,
+        unattributed,
+        loop_s,
+        cpu_ns,
+        main_cpu,
+        allocations,
+        both,
+        pipeline_rss_mib,
+    ) = timed;
     Ok(RunResult {
         stages,
         total,
@@ -453,8 +480,7 @@ fn run_once(
         allocations,
         both_renderings: both,
         pipeline_rss_mib,
-        // The render stage has no instruction-set selector yet: it runs the detected set.
-        isa: [spec.isa, spec.isa, Isa::detect()],
+        isa: [spec.isa, spec.isa, spec.isa],
     })
 }
 

@@ -1,0 +1,582 @@
+//! The goal histograms of a whole frame (Eq. 17), counted fast: the "statistics" stage of
+//! [`crate::pipeline::Pipeline`].
+//!
+//! [`GoalHistogram::add`] bins one value at a time; a frame has a million pixels and two
+//! classes, and that loop (a log10, a branch and a scattered increment per value) was the
+//! largest stage of the frame (15 ms of 46 on one thread, docs/perf.md). [`GoalCounter`]:
+//!
+//! - samples every [`SAMPLE_STEP`]-th pixel of every [`SAMPLE_STEP`]-th row: the histogram is a
+//!   statistic of the frame, and a quarter of a million samples place its densest window as
+//!   well as a million do (the error this causes is measured in the tests below and in
+//!   docs/perf.md);
+//! - computes the bin indices of a run of samples in a loop compiled for the CPU's vector unit
+//!   ([`Binner::index`] is branch-free), then increments the bins in a scalar loop, with the
+//!   saturated and the zero pixels counted in two extra bins so that loop has no branch either,
+//!   alternating between two copies of each histogram;
+//! - splits the frame into row bands, each with its own counts, run on the caller's rayon pool
+//!   and summed into the two [`GoalHistogram`]s at the end.
+//!
+//! Everything is sized in [`GoalCounter::new`]: counting a frame allocates nothing. The scalar
+//! reference is [`GoalHistogram::add`] on the same samples; the tests require identical bins.
+
+use crate::error::PipelineError;
+use crate::isa::Isa;
+use crate::model::adaptation::{Binner, GoalHistogram};
+use crate::planes::Plane;
+use crate::radiance::bands::{self, MAX_BANDS};
+
+/// Every this many pixels and rows are counted. Why 2: a quarter of the pixels is still a
+/// quarter of a million samples at 1320x736, so the densest 1.6-decade window of the
+/// histogram moves by at most one 0.01-decade bin against the full count on the test scenes
+/// (measured below), while the stage costs a quarter; a factor of 4 would start to miss
+/// small bright objects of a few pixels that the full count sees.
+pub const SAMPLE_STEP: usize = 2;
+
+/// Samples whose indices are computed in one vector loop before they are counted. Why 64:
+/// four AVX2-wide blocks of 16, small enough that the two index arrays stay in registers and
+/// L1, long enough to amortise the loop's setup.
+const RUN: usize = 64;
+
+/// Counts the goal histograms of whole frames (see the module docs).
+#[derive(Debug)]
+pub struct GoalCounter {
+    width: usize,
+    height: usize,
+    threads: usize,
+    isa: Isa,
+    rows_per_band: usize,
+    /// Per band: two copies of the cones' `bins + 2` counts (see `count_band`), then two of
+    /// the rods'.
+    counts: Vec<u32>,
+    cone_len: usize,
+    rod_len: usize,
+}
+
+/// One band's work: its rows of the three planes and its counts.
+struct Job<'a> {
+    y: &'a [f32],
+    r: &'a [f32],
+    mask: &'a [u8],
+    cones: &'a mut [u32],
+    rods: &'a mut [u32],
+}
+
+impl GoalCounter {
+    /// A counter for `width x height` frames and the bins of `cones` and `rods`.
+    pub fn new(
+        width: usize,
+        height: usize,
+        threads: usize,
+        cones: &GoalHistogram,
+        rods: &GoalHistogram,
+    ) -> Result<GoalCounter, PipelineError> {
+        bands::check_threads(threads)?;
+        if width == 0 || height == 0 {
+            return Err(PipelineError::geometry(
+                "frame",
+                format!("{width}x{height}; expected a non-empty frame"),
+            ));
+        }
+        // Bands start on a sampled row, so every band samples the same rows a single band
+        // would.
+        let rows_per_band = bands::rows_per_band(height, threads).next_multiple_of(SAMPLE_STEP);
+        let n_bands = height.div_ceil(rows_per_band);
+        let (cone_len, rod_len) = (
+            cones.binner().zeros as usize + 1,
+            rods.binner().zeros as usize + 1,
+        );
+        Ok(GoalCounter {
+            width,
+            height,
+            threads,
+            isa: Isa::detect(),
+            rows_per_band,
+            counts: vec![0; n_bands * 2 * (cone_len + rod_len)],
+            cone_len,
+            rod_len,
+        })
+    }
+
+    /// Runs the index loop with `isa` (`Scalar`: the baseline build of the same code).
+    pub fn with_isa(mut self, isa: Isa) -> Result<GoalCounter, PipelineError> {
+        if !isa.is_supported() {
+            return Err(PipelineError::value(
+                "isa",
+                format!("{} is not supported by this CPU", isa.name()),
+            ));
+        }
+        self.isa = isa;
+        Ok(self)
+    }
+
+    /// The instruction set of the index loop.
+    pub fn isa(&self) -> Isa {
+        self.isa
+    }
+
+    /// Resets `cones` and `rods` and counts the frame's samples into them: `y` (cd/m^2) for
+    /// the cones, `r` (scotopic cd/m^2) for the rods, a pixel with a non-zero `mask` as
+    /// saturated in both. Run inside the caller's rayon pool when `threads > 1`.
+    pub fn count(
+        &mut self,
+        y: &Plane<f32>,
+        r: &Plane<f32>,
+        mask: &Plane<u8>,
+        cones: &mut GoalHistogram,
+        rods: &mut GoalHistogram,
+    ) -> Result<(), PipelineError> {
+        let (w, h) = (self.width, self.height);
+        for (name, pw, ph) in [
+            ("luminance", y.width(), y.height()),
+            ("scotopic luminance", r.width(), r.height()),
+            ("saturation mask", mask.width(), mask.height()),
+        ] {
+            if (pw, ph) != (w, h) {
+                return Err(PipelineError::geometry(
+                    name,
+                    format!("{pw}x{ph}; the goal counter was made for {w}x{h}"),
+                ));
+            }
+        }
+        let (bc, br) = (cones.binner(), rods.binner());
+        if bc.zeros as usize + 1 != self.cone_len || br.zeros as usize + 1 != self.rod_len {
+            return Err(PipelineError::value(
+                "goal histogram",
+                "its bins changed since the goal counter was made",
+            ));
+        }
+        self.counts.iter_mut().for_each(|c| *c = 0);
+        let band_px = self.rows_per_band * w;
+        let mut jobs: heapless::Vec<Job, MAX_BANDS> = heapless::Vec::new();
+        for ((((yb, rb), mb), counts), _) in y
+            .data()
+            .chunks(band_px)
+            .zip(r.data().chunks(band_px))
+            .zip(mask.data().chunks(band_px))
+            .zip(self.counts.chunks_mut(2 * (self.cone_len + self.rod_len)))
+            .zip(0..MAX_BANDS)
+        {
+            let (cones, rods) = counts.split_at_mut(2 * self.cone_len);
+            // Cannot fail: `new` made at most `MAX_BANDS` bands (rows_per_band's cap).
+            let _ = jobs.push(Job {
+                y: yb,
+                r: rb,
+                mask: mb,
+                cones,
+                rods,
+            });
+        }
+        let isa = self.isa;
+        bands::run(&mut jobs, self.threads, |job| {
+            count_band(isa, w, job, bc, br);
+        });
+        drop(jobs);
+        cones.reset();
+        rods.reset();
+        for counts in self.counts.chunks(2 * (self.cone_len + self.rod_len)) {
+            let (c, r) = counts.split_at(2 * self.cone_len);
+            for copy in c.chunks(self.cone_len) {
+                cones.add_counts(copy)?;
+            }
+            for copy in r.chunks(self.rod_len) {
+                rods.add_counts(copy)?;
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Counts the sampled pixels of one band (its first row is a sampled row).
+fn count_band(isa: Isa, width: usize, job: &mut Job, bc: Binner, br: Binner) {
+    let mut ic = [0u32; RUN];
+    let mut ir = [0u32; RUN];
+    let row_step = SAMPLE_STEP * width;
+    let mut start = 0;
+    while start < job.y.len() {
+        let (y, r, m) = (
+            &job.y[start..start + width],
+            &job.r[start..start + width],
+            &job.mask[start..start + width],
+        );
+        // Runs of RUN samples, i.e. RUN * SAMPLE_STEP pixels; the last run may be short.
+        for x0 in (0..width).step_by(RUN * SAMPLE_STEP) {
+            let x1 = (x0 + RUN * SAMPLE_STEP).min(width);
+            let n = (x1 - x0).div_ceil(SAMPLE_STEP);
+            if n == RUN {
+                indices(
+                    isa,
+                    &y[x0..x1],
+                    &r[x0..x1],
+                    &m[x0..x1],
+                    bc,
+                    br,
+                    &mut ic,
+                    &mut ir,
+                );
+            } else {
+                for k in 0..n {
+                    let x = x0 + k * SAMPLE_STEP;
+                    ic[k] = bc.index(y[x], m[x] != 0);
+                    ir[k] = br.index(r[x], m[x] != 0);
+                }
+            }
+            // Two copies of each histogram, even samples into the first, odd into the second:
+            // neighbouring samples often fall into the same bin, and two increments of one
+            // counter in a row wait for each other's store; alternating copies halves that.
+            let (c0, c1) = job.cones.split_at_mut(job.cones.len() / 2);
+            let (r0, r1) = job.rods.split_at_mut(job.rods.len() / 2);
+            for k in (0..n & !1).step_by(2) {
+                c0[ic[k] as usize] += 1;
+                c1[ic[k + 1] as usize] += 1;
+                r0[ir[k] as usize] += 1;
+                r1[ir[k + 1] as usize] += 1;
+            }
+            if n % 2 == 1 {
+                c0[ic[n - 1] as usize] += 1;
+                r0[ir[n - 1] as usize] += 1;
+            }
+        }
+        start += row_step;
+    }
+}
+
+/// The bin indices of `RUN` samples (every `SAMPLE_STEP`-th value of `RUN * SAMPLE_STEP`),
+/// compiled for `isa`.
+#[allow(clippy::too_many_arguments)]
+fn indices(
+    isa: Isa,
+    y: &[f32],
+    r: &[f32],
+    m: &[u8],
+    bc: Binner,
+    br: Binner,
+    ic: &mut [u32; RUN],
+    ir: &mut [u32; RUN],
+) {
+    #[inline(always)]
+    fn body(
+        y: &[f32],
+        r: &[f32],
+        m: &[u8],
+        bc: Binner,
+        br: Binner,
+        ic: &mut [u32; RUN],
+        ir: &mut [u32; RUN],
+    ) {
+        let (y, r, m) = (
+            &y[..RUN * SAMPLE_STEP],
+            &r[..RUN * SAMPLE_STEP],
+            &m[..RUN * SAMPLE_STEP],
+        );
+        for k in 0..RUN {
+            let sat = m[k * SAMPLE_STEP] != 0;
+            ic[k] = bc.index(y[k * SAMPLE_STEP], sat);
+            ir[k] = br.index(r[k * SAMPLE_STEP], sat);
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn avx2(
+        y: &[f32],
+        r: &[f32],
+        m: &[u8],
+        bc: Binner,
+        br: Binner,
+        ic: &mut [u32; RUN],
+        ir: &mut [u32; RUN],
+    ) {
+        body(y, r, m, bc, br, ic, ir)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "sse4.1")]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn sse41(
+        y: &[f32],
+        r: &[f32],
+        m: &[u8],
+        bc: Binner,
+        br: Binner,
+        ic: &mut [u32; RUN],
+        ir: &mut [u32; RUN],
+    ) {
+        body(y, r, m, bc, br, ic, ir)
+    }
+
+    #[cfg(target_arch = "aarch64")]
+    #[target_feature(enable = "neon")]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn neon(
+        y: &[f32],
+        r: &[f32],
+        m: &[u8],
+        bc: Binner,
+        br: Binner,
+        ic: &mut [u32; RUN],
+        ir: &mut [u32; RUN],
+    ) {
+        body(y, r, m, bc, br, ic, ir)
+    }
+
+    match isa {
+        // SAFETY: each arm first checks that the CPU has the feature (a cached atomic load);
+        // the body is safe Rust: the feature changes only code generation.
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2 if isa.is_supported() => unsafe { avx2(y, r, m, bc, br, ic, ir) },
+        #[cfg(target_arch = "x86_64")]
+        Isa::Sse41 if isa.is_supported() => unsafe { sse41(y, r, m, bc, br, ic, ir) },
+        #[cfg(target_arch = "aarch64")]
+        Isa::Neon => unsafe { neon(y, r, m, bc, br, ic, ir) },
+        _ => body(y, r, m, bc, br, ic, ir),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::adaptation::{AdaptationParams, Class};
+
+    /// xorshift64*: deterministic test data without a dependency.
+    struct Rng(u64);
+    impl Rng {
+        fn next(&mut self) -> u64 {
+            self.0 ^= self.0 >> 12;
+            self.0 ^= self.0 << 25;
+            self.0 ^= self.0 >> 27;
+            self.0.wrapping_mul(0x2545_f491_4f6c_dd1d)
+        }
+        fn unit(&mut self) -> f64 {
+            (self.next() >> 11) as f64 / (1u64 << 53) as f64
+        }
+    }
+
+    fn histograms() -> (GoalHistogram, GoalHistogram) {
+        let p = AdaptationParams::default();
+        (
+            GoalHistogram::new(&p, Class::Cones).unwrap(),
+            GoalHistogram::new(&p, Class::Rods).unwrap(),
+        )
+    }
+
+    /// A frame of log-uniform values over 1e-9..1e9 with every special value sprinkled in.
+    fn frame(w: usize, h: usize, seed: u64) -> (Plane<f32>, Plane<f32>, Plane<u8>) {
+        let mut rng = Rng(seed);
+        let special = [
+            0.0f32,
+            -1.0,
+            f32::NAN,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            1e-40,
+            f32::MAX,
+            f32::MIN_POSITIVE,
+        ];
+        let value = |rng: &mut Rng| -> f32 {
+            if rng.next() % 16 == 0 {
+                special[(rng.next() % special.len() as u64) as usize]
+            } else {
+                10f64.powf(rng.unit() * 18.0 - 9.0) as f32
+            }
+        };
+        let mut y = Plane::new(w, h);
+        let mut r = Plane::new(w, h);
+        let mut m = Plane::new(w, h);
+        for i in 0..w * h {
+            y.data_mut()[i] = value(&mut rng);
+            r.data_mut()[i] = value(&mut rng);
+            m.data_mut()[i] = u8::from(rng.next() % 20 == 0);
+        }
+        (y, r, m)
+    }
+
+    /// The reference: `GoalHistogram::add` on exactly the sampled pixels.
+    fn reference(y: &Plane<f32>, r: &Plane<f32>, m: &Plane<u8>) -> (GoalHistogram, GoalHistogram) {
+        let (mut c, mut rd) = histograms();
+        for row in (0..y.height()).step_by(SAMPLE_STEP) {
+            for x in (0..y.width()).step_by(SAMPLE_STEP) {
+                if m.row(row)[x] != 0 {
+                    c.add_saturated();
+                    rd.add_saturated();
+                } else {
+                    c.add(y.row(row)[x]);
+                    rd.add(r.row(row)[x]);
+                }
+            }
+        }
+        (c, rd)
+    }
+
+    fn same(a: &GoalHistogram, b: &GoalHistogram) {
+        assert_eq!(a.counted(), b.counted());
+        assert_eq!(a.zeros(), b.zeros());
+        assert_eq!(a.saturated(), b.saturated());
+        assert_eq!(a.goal(), b.goal());
+    }
+
+    #[test]
+    fn every_isa_and_thread_count_gives_the_reference_bins() {
+        // Widths that leave short runs and odd columns; heights that leave short bands.
+        for (w, h, seed) in [
+            (300usize, 37usize, 1u64),
+            (128, 64, 2),
+            (7, 5, 3),
+            (1, 1, 4),
+        ] {
+            let (y, r, m) = frame(w, h, seed);
+            let (rc, rr) = reference(&y, &r, &m);
+            for isa in Isa::all_supported() {
+                for threads in [1usize, 2, 3] {
+                    let (mut c, mut rd) = histograms();
+                    let pool = rayon::ThreadPoolBuilder::new()
+                        .num_threads(threads)
+                        .build()
+                        .unwrap();
+                    let mut k = GoalCounter::new(w, h, threads, &c, &rd)
+                        .unwrap()
+                        .with_isa(isa)
+                        .unwrap();
+                    pool.install(|| k.count(&y, &r, &m, &mut c, &mut rd))
+                        .unwrap();
+                    same(&c, &rc);
+                    same(&rd, &rr);
+                    // The bins themselves: a goal computed from a histogram with one more
+                    // pixel in any bin would differ somewhere; compare through a second
+                    // count into the same histograms (count resets them first).
+                    pool.install(|| k.count(&y, &r, &m, &mut c, &mut rd))
+                        .unwrap();
+                    same(&c, &rc);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_special_values_land_where_add_puts_them() {
+        let (c, _) = histograms();
+        let b = c.binner();
+        assert_eq!(b.index(0.0, false), b.zeros);
+        assert_eq!(b.index(-3.0, false), b.zeros);
+        assert_eq!(b.index(f32::NAN, false), b.zeros);
+        assert_eq!(b.index(f32::NEG_INFINITY, false), b.zeros);
+        assert_eq!(b.index(f32::INFINITY, false), b.saturated);
+        assert_eq!(b.index(1.0, true), b.saturated);
+        assert_eq!(b.index(1e-40, false), 0);
+        assert_eq!(b.index(f32::MAX, false), b.saturated - 1);
+    }
+
+    /// The sampling's error on textured scenes: smooth gradients over up to six decades with
+    /// a checkerboard of a second level and noise. Where the histogram is nearly flat (a
+    /// gradient), its densest window is ill-defined: windows decades apart hold almost the
+    /// same number of pixels, and any noise (sampling, or the camera's own) moves the goal far.
+    /// So the error measured is what the goal is for: the window `[goal, goal rho]` chosen
+    /// from the samples must hold, in the full frame, at least 98% of the pixels the best
+    /// full-frame window holds. The worst shift in decades is printed for docs/perf.md.
+    #[test]
+    fn the_sampled_goal_holds_as_many_pixels_as_the_full_count() {
+        let (w, h) = (320usize, 184usize);
+        let rho = AdaptationParams::default().rho;
+        let mut rng = Rng(9);
+        let mut worst: (f64, f64) = (1.0, 0.0);
+        for scene in 0..40 {
+            let mut y = Plane::new(w, h);
+            let mut r = Plane::new(w, h);
+            let m = Plane::new(w, h);
+            let (a, span) = (rng.unit() * 8.0 - 5.0, rng.unit() * 6.0);
+            for yy in 0..h {
+                for x in 0..w {
+                    let t = (x as f64 / w as f64 + yy as f64 / h as f64) * 0.5;
+                    let check = if (x / 3 + yy / 3) % 2 == 0 { 0.0 } else { 0.7 };
+                    let noise = rng.unit() * 0.2;
+                    let v = 10f64.powf(a + span * t + check + noise) as f32;
+                    y.data_mut()[yy * w + x] = v;
+                    r.data_mut()[yy * w + x] = 2.0 * v;
+                }
+            }
+            let (mut c, mut rd) = histograms();
+            let mut k = GoalCounter::new(w, h, 1, &c, &rd).unwrap();
+            k.count(&y, &r, &m, &mut c, &mut rd).unwrap();
+            let (mut fc, mut fr) = histograms();
+            fc.add_slice(y.data());
+            fr.add_slice(r.data());
+            for (plane, s, f) in [(&y, c.goal(), fc.goal()), (&r, rd.goal(), fr.goal())] {
+                let held = |g: f64| {
+                    plane
+                        .data()
+                        .iter()
+                        .filter(|&&v| f64::from(v) >= g && f64::from(v) < g * rho)
+                        .count() as f64
+                };
+                let (hs, hf) = (held(s), held(f));
+                let ratio = if hf > 0.0 { hs / hf } else { 1.0 };
+                let shift = (s / f).log10().abs();
+                worst = (worst.0.min(ratio), worst.1.max(shift));
+                assert!(
+                    ratio >= 0.98,
+                    "scene {scene}: sampled goal {s} holds {hs} pixels, full goal {f} {hf}"
+                );
+            }
+        }
+        eprintln!(
+            "sampled goal: least held/best {:.4}, largest shift {:.3} decades",
+            worst.0, worst.1
+        );
+    }
+
+    #[test]
+    fn planes_of_another_size_are_errors() {
+        let (mut c, mut rd) = histograms();
+        let mut k = GoalCounter::new(8, 8, 1, &c, &rd).unwrap();
+        let (y, r, m) = frame(8, 4, 5);
+        assert!(k.count(&y, &r, &m, &mut c, &mut rd).is_err());
+        assert!(GoalCounter::new(0, 8, 1, &c, &rd).is_err());
+        assert!(GoalCounter::new(8, 8, 0, &c, &rd).is_err());
+    }
+}
+
+#[cfg(test)]
+mod speed {
+    use super::*;
+    use crate::model::adaptation::{AdaptationParams, Class};
+
+    /// `cargo test --release -p mesopic-pipeline --lib goal_stats::speed -- --ignored --nocapture`:
+    /// least and median wall time of 60 counts of a 1320x736 frame, per ISA, 1 thread.
+    #[test]
+    #[ignore = "a measurement, not a check"]
+    fn speed_on_a_1320x736_frame() {
+        let (w, h) = (1320usize, 736usize);
+        let p = AdaptationParams::default();
+        let mut c = GoalHistogram::new(&p, Class::Cones).unwrap();
+        let mut r = GoalHistogram::new(&p, Class::Rods).unwrap();
+        let mut y = Plane::new(w, h);
+        let mut rp = Plane::new(w, h);
+        let m = Plane::new(w, h);
+        for (i, v) in y.data_mut().iter_mut().enumerate() {
+            *v = 10f32.powf((i % 977) as f32 * 0.004 - 2.0);
+        }
+        for (i, v) in rp.data_mut().iter_mut().enumerate() {
+            *v = 10f32.powf((i % 499) as f32 * 0.006 - 3.0);
+        }
+        for isa in Isa::all_supported() {
+            let mut k = GoalCounter::new(w, h, 1, &c, &r)
+                .unwrap()
+                .with_isa(isa)
+                .unwrap();
+            let mut t: Vec<f64> = (0..60)
+                .map(|_| {
+                    let t0 = std::time::Instant::now();
+                    k.count(&y, &rp, &m, &mut c, &mut r).unwrap();
+                    t0.elapsed().as_secs_f64() * 1e3
+                })
+                .collect();
+            t.sort_by(f64::total_cmp);
+            eprintln!(
+                "{}: least {:.3} ms, median {:.3} ms",
+                isa.name(),
+                t[0],
+                t[30]
+            );
+        }
+    }
+}
