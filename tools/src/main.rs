@@ -72,7 +72,25 @@ enum Command {
     Bench(cmd::bench::BenchArgs),
 }
 
+/// glibc's threshold above which `malloc` maps blocks of their own (returned to the kernel on
+/// `free`). Why fixed at its initial 128 KiB: by default glibc raises it to the size of every
+/// mapped block that is freed (up to 32 MiB), so after `run` rebuilds its pipeline for a new
+/// bracket, the new pipeline's frame-sized planes come from the heap instead, the freed ones
+/// stay resident in it, and the peak RSS grew by most of a pipeline (docs/perf.md, Memory).
+/// Setting it explicitly turns that adjustment off.
+const MMAP_THRESHOLD: i32 = 128 * 1024;
+
+/// Fixes glibc's mmap threshold (see [`MMAP_THRESHOLD`]); elsewhere nothing to do.
+fn fix_malloc_threshold() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only sets an allocator parameter; it is called before any thread starts.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, MMAP_THRESHOLD);
+    }
+}
+
 fn main() -> ExitCode {
+    fix_malloc_threshold();
     let cli = Cli::parse();
     let result = match &cli.command {
         Command::Demosaic(a) => cmd::demosaic::run(a),
