@@ -6,9 +6,11 @@
 //! - in the order the model predicts: the candle-lit part of the room (seen by the cones, which
 //!   settle within about 5 minutes) recovers first, the dark corners (left to the rods, which
 //!   take tens of minutes) later;
-//! - the chart's letters are legible once adapted (proxy: the difference between a letter's
-//!   board and ink pixels in display luminance, above a visibility floor); the issue's "more
-//!   at 40 minutes than at 5" does not hold yet (see the end of the test).
+//! - more of the chart's letters are legible at 40 minutes than at 5 (proxy: the difference
+//!   between a letter's board and ink pixels in display luminance, above a visibility floor),
+//!   and the chart brightens long after the cones have settled: the chart hangs in the room's
+//!   dark alcove (`scenario::DARK_ROOM_ALCOVE_WHITE` says why there and that dark), where the
+//!   rods carry most of what the viewer sees.
 //!
 //! Where the letters are comes from the virtual camera's own layout
 //! (`virtual_camera::scene::Layout`), so the test knows which output pixels are ink and which
@@ -19,7 +21,7 @@ mod common;
 use std::path::Path;
 
 use common::{run, scratch_dir};
-use mesopic_platform::virtual_camera::scenario::Scenario;
+use mesopic_platform::virtual_camera::scenario::{Scenario, DARK_ROOM_STEP_S};
 use mesopic_platform::virtual_camera::scene::{Layout, BOARD, FAINT_INK, GREY_INK, INK};
 
 /// Sensor size: multiples of 4, large enough that the first letter rows are 10-20 pixels high.
@@ -31,8 +33,9 @@ const FPS: &str = "2";
 const FRAME_S: f64 = 30.0;
 
 /// A letter is legible when its board is brighter than its ink by at least this much display
-/// luminance (1% of the display's white: about 2-3 code values in the dark end of sRGB, the
-/// order of a just-visible step on a display in a dim room) ...
+/// luminance (1% of the display's white: the order of a display's black level plus its
+/// reflections in a dim room, under which a dark board cannot be told from black ink; about
+/// 25 sRGB code values above black, 2-3 around mid grey) ...
 const FLOOR: f64 = 0.01;
 /// ... and by at least this Michelson contrast (Weber fractions of a few percent are the
 /// best a human does at photopic levels; 0.05 leaves margin for the demosaic's blur).
@@ -218,25 +221,43 @@ fn dark_room_dims_at_the_step_then_cones_recover_first_and_rods_later() {
         "dark corners settle at {t_dark} s, the lit part at {t_bright} s"
     );
 
-    // More letters legible at 40 minutes than at 5.
+    // More letters legible at 40 minutes in the room than at 5. Minutes in the room count from
+    // the step; the clip ends at 40 minutes, so "40" is its last frame (39.5 minutes in).
     let spec = Scenario::DarkRoom.build(W as f64 / H as f64);
     let layout = Layout::new(W as f64 / H as f64, &spec);
     let chart = letters(&layout);
     assert!(chart.len() > 40, "{} measurable letters", chart.len());
-    let (n5, n40) = (legible(at(300.0), &chart), legible(at(2400.0), &chart));
+    let in_room = |minutes: f64| at(DARK_ROOM_STEP_S + 60.0 * minutes);
+    let (n5, n40) = (legible(in_room(5.0), &chart), legible(last, &chart));
+    // The chart's board, all letters' cells together: its display luminance after the cones
+    // have settled (9 minutes in the room; the lit part settles by 8 minutes of the clip,
+    // asserted above) and at the end.
+    let board: Vec<usize> = chart.iter().flat_map(|l| l.board.iter().copied()).collect();
+    let (b9, b40) = (mean(in_room(9.0), &board), mean(last, &board));
     eprintln!(
         "room {sun:.3} -> {step:.3} -> {later:.3}; settled: lit {t_bright} s, dark {t_dark} s; \
-         legible {n5} at 5 min, {n40} at 40 min of {}",
+         legible {n5} at 5 min, {n40} at 40 min of {}; chart board {b9:.4} at 9 min, \
+         {b40:.4} at 40 min",
         chart.len()
     );
     // Most of the chart is legible once the viewer has adapted (and not everything: the
     // faintest, smallest letters stay below the floor).
     assert!(2 * n40 > chart.len(), "{n40} of {} legible", chart.len());
     assert!(n40 < chart.len(), "{n40} of {} legible", chart.len());
-    // Open (issue 5): the issue asks for more letters legible at 40 minutes than at 5. With
-    // model.md's rates the cones reach this room's goal within about 4 minutes (see
-    // `settled` above), so at 5 minutes the letters are already at their cone-limited
-    // legibility, and the rods' later gain lifts the ink as much as the board (n5 is 51,
-    // n40 51 here). Not asserted until the scenario or the model reading is revisited.
-    let _ = n5;
+    // More letters at 40 minutes than at 5 (Figure 8), by at least a fifth of the chart: an
+    // effect of the chart's rows, not of single letters flickering across the floor with the
+    // noise (the adapted frames' counts differ by 2-4 letters from frame to frame).
+    assert!(
+        n40 >= n5 + chart.len() / 5,
+        "{n5} letters legible at 5 minutes, {n40} at 40, of {}",
+        chart.len()
+    );
+    // And it is the rods' doing: from 9 minutes, when the cones have settled, to 40 the chart's
+    // board at least triples in brightness (the rod term then carries at least two thirds of
+    // it). With the cones at their floor, nothing but the rods' adaptation changes the
+    // rendering of a static scene after 9 minutes.
+    assert!(
+        b40 >= 3.0 * b9,
+        "chart board {b9:.4} at 9 minutes, {b40:.4} at 40"
+    );
 }

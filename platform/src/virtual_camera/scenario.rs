@@ -78,6 +78,19 @@ pub enum Falloff {
     Uniform,
     /// A point source at (x, y): `1 / (1 + (d / radius)^2)`, 1 at the source.
     Point { x: f64, y: f64, radius: f64 },
+    /// A point source in a room with an alcove: `Point`'s direct light, stopped beyond a
+    /// vertical edge at `edge_x` (the alcove's jamb, between the source and the wall behind
+    /// it; the shadow is on the side away from the source) across a linear penumbra
+    /// `penumbra` wide, plus `bounce`, the light the room's walls reflect into the shadow,
+    /// the same everywhere. `(1 - bounce) direct lit + bounce`, so still 1 at the source.
+    Alcove {
+        x: f64,
+        y: f64,
+        radius: f64,
+        edge_x: f64,
+        penumbra: f64,
+        bounce: f64,
+    },
 }
 
 impl Falloff {
@@ -93,6 +106,25 @@ impl Falloff {
             } => {
                 let d2 = ((x - cx) * (x - cx) + (y - cy) * (y - cy)) / (radius * radius);
                 1.0 / (1.0 + d2)
+            }
+            Falloff::Alcove {
+                x: cx,
+                y: cy,
+                radius,
+                edge_x,
+                penumbra,
+                bounce,
+            } => {
+                let direct = Falloff::Point {
+                    x: cx,
+                    y: cy,
+                    radius,
+                }
+                .at(x, y);
+                // Distance into the shadow, in penumbra widths from its middle.
+                let into = (x - edge_x) * (edge_x - cx).signum() / penumbra.max(1e-9);
+                let lit = (0.5 - into).clamp(0.0, 1.0);
+                (1.0 - bounce) * direct * lit + bounce
             }
         }
     }
@@ -255,6 +287,38 @@ pub enum Scenario {
 
 /// Seconds of sunlight before the dark-room step.
 pub const DARK_ROOM_STEP_S: f64 = 60.0;
+/// White luminance next to the dark room's candle flame, cd/m^2 (issue 5: about 1 cd/m^2 on
+/// the brightest surfaces).
+pub const DARK_ROOM_CANDLE_WHITE: f64 = 1.2;
+/// White luminance in the dark room's alcove, where the resolution chart hangs: 2.4e-4 cd/m^2,
+/// so the chart's board (85%) is at 2e-4 cd/m^2, about white paper under a starlit sky. It
+/// is the candle's light bounced twice (room walls, then the alcove's), 1/5000 of the white
+/// next to the flame.
+///
+/// Why the chart is there. Figure 8: after 5 minutes in the room, when the cones have nearly
+/// settled, only the brightest parts are visible; after 40, when the rods have too, "more
+/// letters are visible". In model.md's reading, as `mesopic process` runs it on this scene
+/// (thresholds from its telemetry):
+/// - the cones fall from sunlight to their floor, the clamp 1e-4 cd/m^2 (this dark scene's
+///   goal is below it), in about 7 minutes (2.5e-4 at 5 minutes in the room); the rods, from
+///   their ceiling 1e2/rho, need 20-40 minutes to come down to the room's goal (2.7e-2
+///   scotopic cd/m^2 at 5 minutes, 1.1e-3 at 40, goal 1e-3);
+/// - a 2e-4 cd/m^2 board is above the settled cones' threshold, but at this level the rod
+///   term of the rendering carries 10-20 times the cones' luminance, so while the rods are
+///   not adapted Eq. 25's kappa (current over adapted rendering) is under 1/10: the board
+///   shows at 0.5-1.2% of the display's white from 5 to 9 minutes (the legibility floor of
+///   `tools/tests/cli_dark_room.rs` is 1%) and at about 23% at 40 minutes. The rods make the
+///   chart legible;
+/// - a brighter alcove does not show it: at 1.2e-3 cd/m^2 of white (an ordinary shadow in a
+///   candle-lit room) the rod term is only about 3 times the cones' and the cones alone put
+///   the letters above the floor by 5 minutes (measured: 43 of 58 letters legible at 5
+///   minutes, 51 at 40; with the chart beside the flame, as before, 51 and 51);
+/// - a darker one is lost in the camera: the simulated sensor's dark current (10 e-/s, not
+///   removed by the calibration) is a veil on the rod channel near 1e-3 scotopic cd/m^2 (the
+///   rods' goal here stays at 0.6-1e-3 whether the alcove is at 2e-5 or 1e-3 cd/m^2), which
+///   already lowers the chart's contrast at 40 minutes; at a tenth of this level the letters
+///   are gone in it.
+pub const DARK_ROOM_ALCOVE_WHITE: f64 = 2.4e-4;
 /// Seconds in the dim room before the balcony door opens.
 pub const BALCONY_OPEN_S: f64 = 20.0;
 
@@ -341,7 +405,10 @@ impl Scenario {
         };
         match *self {
             Scenario::DarkRoom => {
-                let flame = (0.5 * a, 0.80);
+                // The candle stands in front of the ColorChecker; the resolution chart hangs in
+                // the alcove to the right, out of the flame's direct light (see
+                // `DARK_ROOM_ALCOVE_WHITE` for why it is there and that dark).
+                let flame = (0.25 * a, 0.83);
                 ScenarioSpec {
                     lights: vec![
                         Light {
@@ -358,17 +425,22 @@ impl Scenario {
                         Light {
                             name: "candle",
                             illuminant: Illuminant::Planck(1900.0),
-                            // Inverse-square-like: half the irradiance at 0.1 H (about 15 cm
-                            // in a 1.5 m high view), 4% at the chart's far side; so the room
-                            // spans the cones' and the rods' ranges (Figure 8), instead of an
-                            // evenly lit 1 cd/m^2 that the cones see whole within minutes.
-                            falloff: Falloff::Point {
+                            // Direct light inverse-square-like: half the irradiance at 0.1 H
+                            // (about 15 cm in a 1.5 m high view), about 2% at the ColorChecker's
+                            // far corner, so the lit part spans two decades. The alcove's jamb
+                            // (x = 0.49 A, in the gap between the two panels, a 0.03 H
+                            // penumbra) stops it short of the chart; the alcove gets only the
+                            // light the room bounces into it.
+                            falloff: Falloff::Alcove {
                                 x: flame.0,
                                 y: flame.1,
                                 radius: 0.1,
+                                edge_x: 0.49 * a,
+                                penumbra: 0.03,
+                                bounce: DARK_ROOM_ALCOVE_WHITE / DARK_ROOM_CANDLE_WHITE,
                             },
                             // The wax and the wall nearest the flame at about 1 cd/m^2.
-                            timeline: Timeline::constant(1.2),
+                            timeline: Timeline::constant(DARK_ROOM_CANDLE_WHITE),
                         },
                     ],
                     emitters: vec![Emitter {
@@ -648,6 +720,76 @@ mod tests {
             .unwrap_err()
             .contains("dark-room"));
         assert!(Scenario::parse("chart", -1.0, Illuminant::D65).is_err());
+    }
+
+    #[test]
+    fn alcove_falloff_by_hand() {
+        // Source at the origin, radius 0.1, jamb at x = 1 with a 0.2 penumbra, 1% bounce.
+        let f = Falloff::Alcove {
+            x: 0.0,
+            y: 0.0,
+            radius: 0.1,
+            edge_x: 1.0,
+            penumbra: 0.2,
+            bounce: 0.01,
+        };
+        let near = |a: f64, b: f64| (a - b).abs() < 1e-12;
+        // At the source: 0.99 * 1 + 0.01.
+        assert!(near(f.at(0.0, 0.0), 1.0));
+        // One radius away, in the light: 0.99 * 0.5 + 0.01.
+        assert!(near(f.at(0.0, 0.1), 0.505));
+        // The jamb's middle: direct 1 / (1 + 100), half of it gets past.
+        assert!(near(f.at(1.0, 0.0), 0.99 * 0.5 / 101.0 + 0.01));
+        // Beyond the penumbra only the bounce; on the source's side of the jamb no shadow.
+        assert!(near(f.at(1.1, 0.0), 0.01) && near(f.at(3.0, 0.5), 0.01));
+        assert!(near(f.at(-1.0, 0.0), 0.99 / 101.0 + 0.01));
+        // A source on the other side throws the shadow the other way.
+        let g = Falloff::Alcove {
+            x: 2.0,
+            y: 0.0,
+            radius: 0.1,
+            edge_x: 1.0,
+            penumbra: 0.2,
+            bounce: 0.01,
+        };
+        assert!(near(g.at(0.5, 0.0), 0.01) && g.at(1.5, 0.0) > 0.01);
+    }
+
+    #[test]
+    fn dark_room_chart_is_in_the_alcove_and_the_colorchecker_in_the_candle_light() {
+        use super::super::scene::Layout;
+        let aspect = 1320.0 / 736.0;
+        let spec = Scenario::DarkRoom.build(aspect);
+        let layout = Layout::new(aspect, &spec);
+        let candle = &spec.lights[1];
+        let bounce = DARK_ROOM_ALCOVE_WHITE / DARK_ROOM_CANDLE_WHITE;
+        // Every point of the chart's board gets the alcove's light only.
+        let (x0, y0, x1, y1) = layout.board();
+        for i in 0..=10 {
+            for j in 0..=10 {
+                let (x, y) = (
+                    x0 + (x1 - x0) * i as f64 / 10.0,
+                    y0 + (y1 - y0) * j as f64 / 10.0,
+                );
+                let w = DARK_ROOM_CANDLE_WHITE * candle.falloff.at(x, y);
+                assert!(
+                    (w - DARK_ROOM_ALCOVE_WHITE).abs() < 1e-12,
+                    "{w} at ({x}, {y})"
+                );
+            }
+        }
+        // The ColorChecker is candle-lit: every cell centre at least 2% of the flame's white,
+        // far above the alcove.
+        let (cx, cy, cell) = layout.colorchecker();
+        for j in 0..4 {
+            for i in 0..6 {
+                let f = candle.falloff.at(
+                    cx + (i as f64 + 0.575) * cell,
+                    cy + (j as f64 + 0.575) * cell,
+                );
+                assert!(f > 0.015 && f > 50.0 * bounce, "cell ({i}, {j}): {f}");
+            }
+        }
     }
 
     #[test]
