@@ -332,6 +332,55 @@ impl Engine {
         self.rebuilds
     }
 
+    /// The model's rendering mode now.
+    pub fn mode(&self) -> Mode {
+        self.spec.mode
+    }
+
+    /// Renders the model in `mode` from the next frame on (the mode button of `mesopic run`).
+    /// The pipeline has no runtime mode switch, so it is rebuilt with the viewer's current
+    /// thresholds (this allocates: once per press, not per frame); the tone mapper's temporal
+    /// state and the exposure window restart.
+    pub fn set_mode(&mut self, mode: Mode) -> Result<(), CmdError> {
+        if mode == self.spec.mode {
+            return Ok(());
+        }
+        self.spec.mode = mode;
+        if self.model.is_some() {
+            self.model = None;
+            self.model = Some(self.build(mode, self.exposures)?);
+        }
+        Ok(())
+    }
+
+    /// Puts the viewer back to the start state from the next frame on (the reset button of
+    /// `mesopic run`): the adaptation state, the tone mapper's temporal state and the exposure
+    /// window are forgotten. Allocation-free unless a pipeline was rebuilt mid-stream (its
+    /// start is then the carried-over state, so it is built again with the run's start).
+    pub fn reset_adaptation(&mut self) -> Result<(), CmdError> {
+        // Without a last report, `build` (here and at a later bracket change) starts from
+        // `spec.start`.
+        self.last = None;
+        let start = self.spec.start;
+        if let Some(p) = self.model.as_mut() {
+            if p.settings().start == start {
+                p.reset();
+            } else {
+                self.model = None;
+                self.model = Some(self.build(self.spec.mode, self.exposures)?);
+            }
+        }
+        if let Some(p) = self.photopic.as_mut() {
+            if p.settings().start == start {
+                p.reset();
+            } else {
+                self.photopic = None;
+                self.photopic = Some(self.build(Mode::Photopic, self.exposures)?);
+            }
+        }
+        Ok(())
+    }
+
     fn build(&self, mode: Mode, exposures: usize) -> Result<Pipeline, CmdError> {
         // A rebuild mid-stream carries the viewer's thresholds over.
         let start = match &self.last {

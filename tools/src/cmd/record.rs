@@ -17,8 +17,10 @@ use super::run::{
     SourceArgs, SourceSetup, MAX_FRAMES,
 };
 use crate::error::CmdError;
+use crate::live::buttons::{ChipArgs, CHIP_KEYS};
 use crate::live::config::Kind;
 use crate::live::ring::FrameRing;
+use crate::live::strobe::{self, StrobeArgs, StrobeConfig, STROBE_KEYS};
 use crate::live::{self, CaptureSettings, Latency, StatusClock};
 use crate::sinks::McapRecorder;
 
@@ -61,10 +63,21 @@ pub struct RecordArgs {
     /// Print a summary (frames captured, written, dropped, latency) as JSON on stdout.
     #[arg(long)]
     pub json: bool,
+    #[command(flatten)]
+    pub chip: ChipArgs,
+    #[command(flatten)]
+    pub strobe: Box<StrobeArgs>,
 }
 
 pub fn run(args: &RecordArgs) -> Result<(), CmdError> {
-    let r = load_config(args.src.config.as_deref(), RECORD_KEYS)?;
+    let keys: Vec<(&str, Kind)> = RECORD_KEYS
+        .iter()
+        .chain(CHIP_KEYS)
+        .chain(STROBE_KEYS)
+        .copied()
+        .collect();
+    let r = load_config(args.src.config.as_deref(), &keys)?;
+    let strobe_cfg = StrobeConfig::resolve(&args.chip, &args.strobe, &r)?;
     let out = r.get(args.out.as_deref(), "out", None).ok_or_else(|| {
         CmdError::Usage("record: --out CLIP.mcap is required (or `out` in --config)".into())
     })?;
@@ -124,6 +137,11 @@ pub fn run(args: &RecordArgs) -> Result<(), CmdError> {
     metadata.insert("generator".to_string(), "mesopic record".to_string());
     let mut source = opened.source;
     let format = source.format();
+    // The strobe line before the clip: a line that cannot be opened leaves no file.
+    let strobe_line = match &strobe_cfg {
+        Some(c) => Some(strobe::open(c, 1.0 / fps)?),
+        None => None,
+    };
     let mut rec = out.parse(|p| {
         refuse_overwrite(opened.file.as_deref(), Path::new(p))?;
         McapRecorder::create(Path::new(p), format, None, telemetry, metadata.clone())
@@ -134,6 +152,7 @@ pub fn run(args: &RecordArgs) -> Result<(), CmdError> {
         frames,
         pacing,
         auto: auto_exposure(opened.auto_limits, &format),
+        strobe: strobe_line,
     };
     eprintln!(
         "mesopic: record {label} {}x{} -> {}{}",
@@ -222,6 +241,9 @@ pub fn run(args: &RecordArgs) -> Result<(), CmdError> {
             "reconnects": capture.reconnects,
             "exposure_range_s": [min_e, max_e],
             "allocations_per_frame": allocs.per_frame(),
+            "strobe": capture.strobe.map(|(pulses, skipped)| {
+                serde_json::json!({"pulses": pulses, "skipped": skipped})
+            }),
         });
         println!("{j}");
     }

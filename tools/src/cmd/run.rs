@@ -32,11 +32,14 @@ use mesopic_platform::{BracketEntry, BracketSchedule, FrameFormat};
 use super::process::{clip_error, nominal_fps, positive};
 use super::simulate::parse_size;
 use crate::error::CmdError;
+use crate::live::buttons::{self, ButtonArgs, ButtonConfig, ChipArgs};
+use crate::live::clips::{ClipSpec, ClipSwitch};
 use crate::live::config::{ConfigFile, Kind, Resolver};
 use crate::live::ring::FrameRing;
+use crate::live::strobe::{self, StrobeArgs, StrobeConfig};
 use crate::live::{self, AutoExposure, CaptureSettings, Latency, LiveSource, Pacing, StatusClock};
 use crate::setup::{self, Engine, EngineSpec, FrameOrigin};
-use crate::sinks::{self, Chroma, McapRecorder, SinkSpec};
+use crate::sinks::{self, Chroma, SinkSpec};
 
 /// Frames of the default run: 9 s of video, 9 minutes of the dark room at its 60x timelapse.
 pub const DEFAULT_FRAMES: &str = "90";
@@ -156,6 +159,12 @@ pub struct RunArgs {
     /// with --display y4m:-).
     #[arg(long)]
     pub json: bool,
+    #[command(flatten)]
+    pub chip: ChipArgs,
+    #[command(flatten)]
+    pub buttons: Box<ButtonArgs>,
+    #[command(flatten)]
+    pub strobe: Box<StrobeArgs>,
 }
 
 /// Keys of `run --config` and their types (the source keys, then run's own).
@@ -671,7 +680,14 @@ pub fn latency_json(l: &Latency) -> serde_json::Value {
 }
 
 pub fn run(args: &RunArgs) -> Result<(), CmdError> {
-    let r = load_config(args.src.config.as_deref(), RUN_KEYS)?;
+    let keys: Vec<(&str, Kind)> = RUN_KEYS
+        .iter()
+        .chain(buttons::CHIP_KEYS)
+        .chain(buttons::BUTTON_KEYS)
+        .chain(strobe::STROBE_KEYS)
+        .copied()
+        .collect();
+    let r = load_config(args.src.config.as_deref(), &keys)?;
     let display_text = r.value(args.display.as_deref(), "display", "png:./mesopic-out/");
     let display = display_text.parse(SinkSpec::parse_display)?;
     let frames = r
@@ -699,9 +715,24 @@ pub fn run(args: &RunArgs) -> Result<(), CmdError> {
     let record = r.get(args.record.as_deref(), "record", None);
     let record_processed = r.switch(args.record_processed, "record_processed");
     let record_telemetry = r.switch(args.record_telemetry, "record_telemetry");
-    if (record_processed || record_telemetry) && record.is_none() {
+    let button_cfg = ButtonConfig::resolve(&args.chip, &args.buttons, &r)?;
+    let record_button = button_cfg.as_ref().is_some_and(ButtonConfig::has_record);
+    let strobe_cfg = StrobeConfig::resolve(&args.chip, &args.strobe, &r)?;
+    if let (Some(b), Some(s)) = (&button_cfg, &strobe_cfg) {
+        if let Some((role, _)) = b.lines.iter().find(|(_, l)| *l == s.line) {
+            return Err(CmdError::Usage(format!(
+                "--strobe {}: line {} is already the {} button's",
+                s.line,
+                s.line,
+                buttons::role_name(*role)
+            )));
+        }
+    }
+    if (record_processed || record_telemetry) && record.is_none() && !record_button {
         return Err(CmdError::Usage(
-            "--record-processed / --record-telemetry need --record PATH.mcap".into(),
+            "--record-processed / --record-telemetry need --record PATH.mcap or \
+             --button-record LINE"
+                .into(),
         ));
     }
     if args.json && display == SinkSpec::Y4mStdout {
@@ -745,45 +776,76 @@ pub fn run(args: &RunArgs) -> Result<(), CmdError> {
         Engine::new(spec, format).map_err(|e| CmdError::Usage(format!("{label}: {e}")))?;
     let (ow, oh) = (engine.out_width(), engine.out_height());
     let mut sink = sinks::open(&display, ow, oh, fps, chroma)?;
-    let mut recorder = match &record {
-        Some(s) => {
-            metadata.insert("generator".to_string(), "mesopic run".to_string());
-            Some(s.parse(|p| {
-                refuse_overwrite(file.as_deref(), Path::new(p))?;
-                McapRecorder::create(
-                    Path::new(p),
-                    format,
-                    record_processed.then_some((ow, oh)),
-                    record_telemetry,
-                    metadata.clone(),
-                )
-            })?)
-        }
+    metadata.insert("generator".to_string(), "mesopic run".to_string());
+    let clip_spec = ClipSpec {
+        format,
+        processed: record_processed.then_some((ow, oh)),
+        telemetry: record_telemetry,
+        metadata,
+    };
+    let record_dir = button_cfg.as_ref().and_then(|b| b.record_dir.clone());
+    let mut clips = match (&record, record_dir) {
+        (_, Some(dir)) => ClipSwitch::new(clip_spec, &dir, "clip", file.as_deref()),
+        (Some(s), None) => ClipSwitch::beside(clip_spec, Path::new(&s.value), file.as_deref()),
+        (None, None) => ClipSwitch::new(
+            clip_spec,
+            Path::new(buttons::DEFAULT_RECORD_DIR),
+            "clip",
+            file.as_deref(),
+        ),
+    };
+    if record_button {
+        clips.create_dir()?;
+    }
+    // The GPIO lines before the first clip: a line that cannot be opened leaves no file.
+    let mut controls = match &button_cfg {
+        Some(b) => Some(buttons::open(b, mode, record.is_some())?),
         None => None,
     };
+    let strobe_line = match &strobe_cfg {
+        Some(c) => Some(strobe::open(c, 1.0 / fps)?),
+        None => None,
+    };
+    if let Some(s) = &record {
+        s.parse(|p| clips.start_at(Path::new(p)))?;
+    }
     live::signals::install().map_err(CmdError::Runtime)?;
     let ring = FrameRing::new(format, queue + 1, pacing.overflow());
     let settings = CaptureSettings {
         frames,
         pacing,
         auto: auto_exposure(auto_limits, &format),
+        strobe: strobe_line,
     };
     eprintln!(
-        "mesopic: run {label} {}x{} -> {}{}, {frames} frames",
+        "mesopic: run {label} {}x{} -> {}{}, {frames} frames{}",
         format.width,
         format.height,
         display_text.value,
         record
             .as_ref()
-            .map_or(String::new(), |s| format!(" (recording {})", s.value))
+            .map_or(String::new(), |s| format!(" (recording {})", s.value)),
+        button_cfg.as_ref().map_or(String::new(), |b| format!(
+            "; buttons on {}: {}",
+            b.chip.display(),
+            b.lines
+                .iter()
+                .map(|(role, l)| format!("{} line {l}", buttons::role_name(*role)))
+                .collect::<Vec<_>>()
+                .join(", ")
+        ))
     );
     let counters = live::LiveCounters::default();
     let mut latency = Latency::new();
     let mut clock = StatusClock::new();
     let mut processed = 0u64;
     let mut allocs = live::AllocMeter::default();
-    let mut record_error: Option<CmdError> = None;
     let capture = live::run(&mut source, &ring, settings, &counters, |slot| {
+        // The buttons act before the frame: a reset or a mode shows on this frame, a clip
+        // started holds it.
+        if let Some(c) = controls.as_mut() {
+            c.step(&mut engine, &mut clips)?;
+        }
         let t0 = Instant::now();
         let report = engine.process(&slot.buf, &slot.info)?;
         let t1 = Instant::now();
@@ -796,7 +858,7 @@ pub fn run(args: &RunArgs) -> Result<(), CmdError> {
         processed += 1;
         // A failed recording (disk full, file-size limit) stops the recording, never the
         // display: the writer has already cut the clip back to its last complete chunk.
-        if let Some(rec) = recorder.as_mut().filter(|_| record_error.is_none()) {
+        if clips.is_recording() {
             let total_ms = (t1 - t0).as_secs_f64() * 1e3;
             let t = setup::telemetry(
                 &slot.info,
@@ -804,22 +866,27 @@ pub fn run(args: &RunArgs) -> Result<(), CmdError> {
                 ring.dropped(),
                 &[("process", total_ms), ("sink", sink_ms)],
             );
-            let written = rec
-                .raw(&slot.buf, &slot.info)
-                .and_then(|()| rec.processed(engine.output(), slot.info.meta.timestamp_ns))
-                .and_then(|()| rec.telemetry(&t));
-            if let Err(e) = written {
-                eprintln!("mesopic: recording stopped: {e}; the display goes on");
-                record_error = Some(e);
-            }
+            clips.write(&slot.buf, &slot.info, engine.output(), &t);
         }
         allocs.frame(processed);
         if let Some((t, fps_now)) = clock.due(processed) {
             let (mean, max) = latency.take_window();
+            // With buttons: the rendering mode and the clip being recorded.
+            let controls_status = match (&controls, clips.recording()) {
+                (None, _) => String::new(),
+                (Some(_), rec) => format!(
+                    ", {}{}",
+                    engine.mode().name(),
+                    rec.map_or(String::new(), |(p, n)| format!(
+                        ", recording {} ({n} frames)",
+                        p.display()
+                    ))
+                ),
+            };
             eprintln!(
                 "mesopic: {t:.1} s: frame {processed}, {fps_now:.1} fps, latency {mean:.0} ms \
                  (max {max:.0}), dropped {}, viewer l = ({:.3e} cd/m^2, {:.3e} scot), goal \
-                 ({:.3e}, {:.3e}), {} exposures",
+                 ({:.3e}, {:.3e}), {} exposures{controls_status}",
                 ring.dropped(),
                 report.state.cones,
                 report.state.rods,
@@ -832,13 +899,21 @@ pub fn run(args: &RunArgs) -> Result<(), CmdError> {
     });
     // Finish the sinks and the recording whatever happened, then report.
     let sink_done = sink.finish();
-    let rec_done = recorder.as_mut().map(|r| r.finish()).transpose();
+    let was_recording = clips.is_recording();
+    let rec_done = clips.stop();
+    if let (true, Ok(Some((p, n)))) = (record_button && was_recording, &rec_done) {
+        eprintln!("mesopic: recording finished: {} ({n} frames)", p.display());
+    }
     let capture = capture?;
     sink_done?;
     // After a failed recording its error is the run's (exit 1), reported after the summary.
-    let recorded = match record_error {
-        Some(_) => None,
-        None => rec_done?,
+    let record_error = clips.failure().cloned();
+    let recorded = match (&record_error, record.is_some() || record_button) {
+        (Some(_), _) | (None, false) => None,
+        (None, true) => {
+            rec_done?;
+            Some(clips.finished().iter().map(|(_, n)| n).sum::<u64>())
+        }
     };
     if let Some(w) = &capture.warning {
         eprintln!("mesopic: warning: {w}");
@@ -875,6 +950,18 @@ pub fn run(args: &RunArgs) -> Result<(), CmdError> {
             "goal_cones": gc,
             "goal_rods": gr,
             "rebuilds": engine.rebuilds(),
+            "clips": clips
+                .finished()
+                .iter()
+                .map(|(p, n)| serde_json::json!({"path": p.display().to_string(), "frames": n}))
+                .collect::<Vec<_>>(),
+            "strobe": capture.strobe.map(|(pulses, skipped)| {
+                serde_json::json!({"pulses": pulses, "skipped": skipped})
+            }),
+            "presses": controls.as_ref().map(|c| {
+                let p = c.presses();
+                serde_json::json!({"record": p.record, "reset": p.reset, "mode": p.mode})
+            }),
             "allocations_per_frame": allocations_per_frame,
         });
         println!("{j}");

@@ -17,10 +17,16 @@
 //!   ([`FrameStatistics`]), feeds the [`AutoBracket`] controller and, at the end of a bracket
 //!   cycle, programs the source with the controller's schedule when it changed.
 //! - [`config`]: the `--config RUN.toml` file.
+//! - [`buttons`]: the GPIO buttons of `mesopic run` (record, reset, mode), polled once per
+//!   processed frame; [`clips`]: the recordings they start and stop; [`strobe`]: a GPIO
+//!   output pulsed by the capture thread before each frame request.
 
+pub mod buttons;
+pub mod clips;
 pub mod config;
 pub mod ring;
 pub mod signals;
+pub mod strobe;
 
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
@@ -130,6 +136,8 @@ pub struct CaptureSettings {
     pub frames: u64,
     pub pacing: Pacing,
     pub auto: Option<AutoExposure>,
+    /// `--strobe`: pulsed before each frame request.
+    pub strobe: Option<Box<dyn strobe::FrameStrobe>>,
 }
 
 /// Why the capture stopped.
@@ -175,6 +183,8 @@ pub struct CaptureReport {
     pub warning: Option<String>,
     /// Times the source was lost and came back ([`FrameSource::reconnect`]).
     pub reconnects: u64,
+    /// Strobe pulses started and frame requests it skipped (`--strobe` only).
+    pub strobe: Option<(u64, u64)>,
 }
 
 /// Counters the consumer can read while the capture runs (for status lines).
@@ -238,7 +248,10 @@ fn capture_loop(
         last_bracket: None,
         warning: None,
         reconnects: 0,
+        strobe: None,
     };
+    // The frame delivered last (the strobe predicts the next one's exposure from it).
+    let mut last_info: Option<FrameInfo> = None;
     if let Some(a) = settings.auto.as_mut() {
         a.start(src.as_mut())
             .map_err(|e| CmdError::Runtime(format!("auto bracket: {e}")))?;
@@ -275,10 +288,14 @@ fn capture_loop(
             report.ended = Ended::Consumer;
             break;
         };
+        if let Some(s) = settings.strobe.as_mut() {
+            s.frame(last_info.as_ref());
+        }
         match src.next_frame(&mut slot.buf) {
             Ok(info) => {
                 slot.info = info;
                 slot.captured = Instant::now();
+                last_info = Some(info);
             }
             Err(e) => {
                 ring.give_back(slot);
@@ -322,6 +339,7 @@ fn capture_loop(
         counters.captured.store(report.captured, Ordering::Relaxed);
     }
     report.source_dropped = src.stats().dropped;
+    report.strobe = settings.strobe.as_ref().map(|s| s.counts());
     Ok(report)
 }
 

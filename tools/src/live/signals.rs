@@ -58,17 +58,32 @@ pub fn received() -> Option<&'static str> {
     }
 }
 
+/// Held by the unit tests that raise a signal or run the live loop: the flags are global to
+/// the test process, so a test that raises one clears them before it lets the others run.
+#[cfg(test)]
+pub static TEST_LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+/// [`TEST_LOCK`], whether or not a test holding it panicked.
+#[cfg(test)]
+pub fn test_lock() -> std::sync::MutexGuard<'static, ()> {
+    TEST_LOCK.lock().unwrap_or_else(|p| p.into_inner())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
     #[test]
     fn sigterm_sets_the_flag_instead_of_killing() {
+        let _serial = test_lock();
         install().unwrap();
         assert!(!stop_requested());
         // SAFETY: raising a signal whose handler was just installed.
         assert_eq!(unsafe { libc::raise(libc::SIGTERM) }, 0);
         assert!(stop_requested());
         assert_eq!(received(), Some("SIGTERM"));
+        // Back to no signal for the other tests of this process.
+        STOP.store(false, Ordering::SeqCst);
+        SIGNAL.store(0, Ordering::SeqCst);
     }
 }
