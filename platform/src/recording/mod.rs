@@ -11,6 +11,7 @@
 //! too, so every frame whose bytes reached the OS is recovered. The writer's [`FlushPolicy`]
 //! bounds what can be lost (see [`writer`]).
 
+pub mod mcap_writer;
 pub mod reader;
 pub mod schema;
 pub mod writer;

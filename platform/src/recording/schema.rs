@@ -91,9 +91,16 @@ fn cfa_text(tile: &CfaTile, out: &mut [u8; MAX_CFA_LEN]) -> usize {
 
 /// Encodes one raw frame (samples packed row-major) into `out` (cleared first).
 pub fn encode_raw(format: &FrameFormat, data: &[u16], info: &FrameInfo, out: &mut Vec<u8>) {
+    out.clear();
+    append_raw(format, data, info, out);
+}
+
+/// Appends one raw-frame message to `out` (what the clip writer does, straight into its write
+/// buffer): at most [`raw_message_capacity`] bytes.
+pub fn append_raw(format: &FrameFormat, data: &[u16], info: &FrameInfo, out: &mut Vec<u8>) {
     let mut cfa = [0u8; MAX_CFA_LEN];
     let cfa_len = cfa_text(&format.cfa, &mut cfa);
-    out.clear();
+    let base = out.len();
     out.extend_from_slice(&CDR_LE_HEADER);
     let m = &info.meta;
     out.extend_from_slice(&m.sequence.to_le_bytes());
@@ -106,13 +113,13 @@ pub fn encode_raw(format: &FrameFormat, data: &[u16], info: &FrameInfo, out: &mu
     out.extend_from_slice(&format.white_level.to_le_bytes());
     out.extend_from_slice(&[format.bit_depth, info.bracket_index, info.bracket_count, 0]);
     out.extend_from_slice(&(data.len() as u32).to_le_bytes());
-    debug_assert_eq!(out.len(), RAW_DATA_OFFSET);
+    debug_assert_eq!(out.len() - base, RAW_DATA_OFFSET);
     let start = out.len();
     out.resize(start + 2 * data.len(), 0);
     for (dst, v) in out[start..].chunks_exact_mut(2).zip(data) {
         dst.copy_from_slice(&v.to_le_bytes());
     }
-    while (out.len() - 4) % 4 != 0 {
+    while (out.len() - base - 4) % 4 != 0 {
         out.push(0);
     }
     out.extend_from_slice(&((cfa_len + 1) as u32).to_le_bytes());
@@ -307,7 +314,8 @@ pub fn processed_message_capacity(width: usize, height: usize) -> usize {
     (3 * width * height).div_ceil(3) * 4 + 256
 }
 
-/// Encodes an 8-bit RGB image (`3 * width` bytes per row, packed) as `foxglove.RawImage` JSON.
+/// Encodes an 8-bit RGB image (`3 * width` bytes per row, packed) as `foxglove.RawImage` JSON
+/// into `out` (cleared first).
 pub fn encode_processed(
     rgb: &[u8],
     width: usize,
@@ -316,6 +324,17 @@ pub fn encode_processed(
     out: &mut Vec<u8>,
 ) {
     out.clear();
+    append_processed(rgb, width, height, timestamp_ns, out);
+}
+
+/// Appends a processed-frame message to `out` (at most [`processed_message_capacity`] bytes).
+pub fn append_processed(
+    rgb: &[u8],
+    width: usize,
+    height: usize,
+    timestamp_ns: u64,
+    out: &mut Vec<u8>,
+) {
     let head = format_args!(
         "{{\"timestamp\":{{\"sec\":{},\"nsec\":{}}},\"frame_id\":\"{FRAME_ID}\",\"width\":{width},\"height\":{height},\"encoding\":\"rgb8\",\"step\":{},\"data\":\"",
         timestamp_ns / 1_000_000_000,
@@ -561,6 +580,28 @@ mod tests {
             .unwrap_err()
             .0
             .contains("31 samples"));
+    }
+
+    #[test]
+    fn appended_messages_are_the_encoded_ones_after_any_prefix() {
+        // The writer appends into its write buffer at any offset: the CDR alignment of the CFA
+        // string is relative to the message, not the buffer. Odd frame sizes need padding.
+        for (w, h) in [(3, 1), (5, 3), (2, 2)] {
+            let f = fmt(w, h, "RGBP");
+            let data: Vec<u16> = (0..(w * h) as u16).collect();
+            let mut want = Vec::new();
+            encode_raw(&f, &data, &info(3), &mut want);
+            for prefix in 0..5 {
+                let mut out = vec![0xAA; prefix];
+                append_raw(&f, &data, &info(3), &mut out);
+                assert_eq!(&out[prefix..], &want[..], "{w}x{h} after {prefix} bytes");
+            }
+        }
+        let mut want = Vec::new();
+        encode_processed(&[9, 8, 7], 1, 1, 42, &mut want);
+        let mut out = b"xyz".to_vec();
+        append_processed(&[9, 8, 7], 1, 1, 42, &mut out);
+        assert_eq!(&out[3..], &want[..]);
     }
 
     #[test]

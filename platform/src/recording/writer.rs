@@ -25,18 +25,20 @@
 //!   end of the last complete chunk and closed with a Data End record, a footer and the end
 //!   magic, so every MCAP reader opens it; the frames after that chunk (at most one chunk) are
 //!   lost. Every later write returns the same error.
+//!
+//! The file is written by our own MCAP writer ([`super::mcap_writer`]), whose buffers are all
+//! reserved by [`ClipWriter::create`]: writing a frame (raw, processed, telemetry, scene),
+//! closing a chunk and syncing allocate nothing (`platform/tests/no_alloc.rs` counts). A raw
+//! frame is encoded straight into the write buffer, so its samples are copied once.
 
+use super::mcap_writer::{self, McapOut, MAGIC};
 use super::schema::{self, SceneTruth, Telemetry};
 use super::ClipError;
 use crate::source::{FrameFormat, FrameInfo, RawFrameBuf};
-use mcap::records::{op, MessageHeader};
-use mcap::WriteOptions;
 use std::collections::BTreeMap;
 use std::fs::File;
-use std::io::{self, BufWriter, Seek, SeekFrom, Write};
+use std::io;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 /// Default target chunk size: 4 MiB holds two full 1320x736 raw frames; bigger chunks only
@@ -46,8 +48,9 @@ pub const DEFAULT_CHUNK_SIZE: u64 = 4 << 20;
 /// Default flush interval in raw frames: at 30 fps a crash loses at most a third of a second.
 pub const DEFAULT_FLUSH_EVERY: u32 = 10;
 
-/// I/O buffer of the file writer: large sequential writes, about one raw frame. It is also
-/// what a killed process can lose of an open chunk beyond the frames in complete chunks.
+/// I/O buffer of the file writer: large sequential writes, about one raw frame (the buffer is
+/// one largest message if that is more). It is also what a killed process can lose of an
+/// open chunk beyond the frames in complete chunks.
 pub const FILE_BUFFER: usize = 2 << 20;
 
 /// Linux `errno` values of a full disk (ENOSPC), an exceeded quota (EDQUOT) and an exceeded
@@ -133,57 +136,19 @@ impl WriteFailureKind {
     }
 }
 
-/// The words of an MCAP write error: the OS's for I/O errors (the crate's own text for them is
-/// generic), else the crate's.
-fn describe(e: &mcap::McapError) -> String {
-    match e {
-        mcap::McapError::Io(io) => io.to_string(),
-        other => other.to_string(),
-    }
-}
-
 /// The end of a clip whose writing failed: a Data End record (CRC 0 = not computed), a footer
 /// with no summary (offsets 0), and the end magic. 50 bytes, so it fits where the failed chunk
 /// was.
 fn closing_records() -> [u8; 50] {
     let mut b = [0u8; 50];
-    b[0] = op::DATA_END;
+    b[0] = mcap_writer::op::DATA_END;
     b[1..9].copy_from_slice(&4u64.to_le_bytes());
     // b[9..13]: data section CRC 0.
-    b[13] = op::FOOTER;
+    b[13] = mcap_writer::op::FOOTER;
     b[14..22].copy_from_slice(&20u64.to_le_bytes());
     // b[22..42]: summary start, summary offset start, summary CRC, all 0.
-    b[42..50].copy_from_slice(mcap::MAGIC);
+    b[42..50].copy_from_slice(MAGIC);
     b
-}
-
-/// The file under the MCAP writer. Once the clip was closed after a failure it refuses every
-/// write, so the MCAP writer's own clean-up (its drop flushes and writes a summary) cannot
-/// write past the closing records.
-struct Sink {
-    file: Arc<File>,
-    closed: Arc<AtomicBool>,
-}
-
-impl Write for Sink {
-    fn write(&mut self, buf: &[u8]) -> io::Result<usize> {
-        if self.closed.load(Ordering::Relaxed) {
-            return Err(io::Error::other(
-                "the clip was closed after a write failure",
-            ));
-        }
-        (&*self.file).write(buf)
-    }
-
-    fn flush(&mut self) -> io::Result<()> {
-        Ok(())
-    }
-}
-
-impl Seek for Sink {
-    fn seek(&mut self, pos: SeekFrom) -> io::Result<u64> {
-        (&*self.file).seek(pos)
-    }
 }
 
 /// How a clip is written.
@@ -223,9 +188,7 @@ pub const CLIP_METADATA_NAME: &str = "mesopic.clip";
 /// the summary (dropping the writer finishes too, silently). When chunks are closed and synced
 /// is its [`FlushPolicy`] (module docs: the data-loss bound).
 pub struct ClipWriter {
-    mcap: mcap::Writer<BufWriter<Sink>>,
-    file: Arc<File>,
-    closed: Arc<AtomicBool>,
+    out: McapOut,
     policy: FlushPolicy,
     chunk_size: u64,
     /// Message bytes in the open chunk.
@@ -239,17 +202,30 @@ pub struct ClipWriter {
     synced_frames: u64,
     last_sync: Instant,
     failure: Option<(WriteFailureKind, ClipError)>,
+    /// The summary was written (or the writer stopped): nothing is left for `drop` to do.
+    finished: bool,
     path: PathBuf,
     format: FrameFormat,
     raw_channel: u16,
-    processed_channel: Option<(u16, usize, usize)>,
+    /// Longest raw message (the room `write_raw` asks the write buffer for).
+    raw_capacity: usize,
+    /// Channel id, size and longest message of the processed frames.
+    processed_channel: Option<(u16, usize, usize, usize)>,
     telemetry_channel: Option<u16>,
     scene_channel: Option<u16>,
-    bytes: Vec<u8>,
     text: String,
     since_flush: u32,
     frames: u64,
     message_seq: u32,
+}
+
+/// The error of a failed write: the kind and the OS's words, naming the file.
+fn io_error(path: &Path, e: &io::Error) -> ClipError {
+    ClipError::Io(format!(
+        "{}: {} ({e})",
+        path.display(),
+        WriteFailureKind::of(e).name()
+    ))
 }
 
 impl ClipWriter {
@@ -276,36 +252,31 @@ impl ClipWriter {
         format
             .validate()
             .map_err(|e| ClipError::Format(format!("{}: {e}", path.display())))?;
-        let io = |e: mcap::McapError| {
-            let kind = match &e {
-                mcap::McapError::Io(io) => WriteFailureKind::of(io),
-                _ => WriteFailureKind::WriteFailed,
-            };
-            ClipError::Io(format!(
-                "{}: {} ({})",
-                path.display(),
-                kind.name(),
-                describe(&e)
-            ))
+        let io = |e: io::Error| io_error(path, &e);
+        let file = File::create(path)
+            .map_err(|e| ClipError::Io(format!("{}: cannot create: {e}", path.display())))?;
+        let chunk_size = options.chunk_size.max(1);
+        let raw_capacity = schema::raw_message_capacity(&format);
+        let processed_capacity = options
+            .processed
+            .map_or(0, |(w, h)| schema::processed_message_capacity(w, h));
+        // Messages of one channel in a chunk: one per raw frame, and a chunk closes after
+        // `every_frames` frames or once it is past `chunk_size` bytes (one raw frame more at
+        // most); one spare.
+        let by_size = (chunk_size / raw_capacity as u64).saturating_add(1);
+        let by_count = match policy.every_frames {
+            0 => u64::MAX,
+            n => u64::from(n),
         };
-        let file = Arc::new(
-            File::create(path)
-                .map_err(|e| ClipError::Io(format!("{}: cannot create: {e}", path.display())))?,
-        );
-        let closed = Arc::new(AtomicBool::new(false));
-        let sink = Sink {
-            file: Arc::clone(&file),
-            closed: Arc::clone(&closed),
-        };
-        // The writer closes chunks itself (size, frame count, age), so that it knows where
-        // every complete chunk ends: the MCAP writer's own size limit is off.
-        let mut mcap = WriteOptions::new()
-            .compression(None)
-            .chunk_size(None)
-            .profile("")
-            .library(concat!("mesopic-platform/", env!("CARGO_PKG_VERSION")))
-            .create(BufWriter::with_capacity(FILE_BUFFER, sink))
-            .map_err(io)?;
+        let per_chunk = by_size.min(by_count).saturating_add(1) as usize;
+        let mut out = McapOut::create(
+            file,
+            "",
+            concat!("mesopic-platform/", env!("CARGO_PKG_VERSION")),
+            raw_capacity.max(processed_capacity),
+            per_chunk,
+        )
+        .map_err(io)?;
         let mut meta = BTreeMap::new();
         meta.insert("width".to_string(), format.width.to_string());
         meta.insert("height".to_string(), format.height.to_string());
@@ -313,24 +284,24 @@ impl ClipWriter {
         meta.insert("black_level".to_string(), format.black_level.to_string());
         meta.insert("white_level".to_string(), format.white_level.to_string());
         meta.insert("cfa".to_string(), format.cfa.to_string());
-        let raw_schema = mcap
+        let raw_schema = out
             .add_schema(
                 schema::RAW_SCHEMA_NAME,
                 "ros2msg",
                 schema::RAW_SCHEMA.as_bytes(),
             )
             .map_err(io)?;
-        let raw_channel = mcap
+        let raw_channel = out
             .add_channel(raw_schema, schema::RAW_TOPIC, "cdr", &meta)
             .map_err(io)?;
-        let json_channel = |mcap: &mut mcap::Writer<_>, name: &str, body: &str, topic: &str| {
-            let id = mcap.add_schema(name, "jsonschema", body.as_bytes())?;
-            mcap.add_channel(id, topic, "json", &BTreeMap::new())
+        let json_channel = |out: &mut McapOut, name: &str, body: &str, topic: &str| {
+            let id = out.add_schema(name, "jsonschema", body.as_bytes())?;
+            out.add_channel(id, topic, "json", &BTreeMap::new())
         };
         let processed_channel = match options.processed {
             Some((w, h)) => Some((
                 json_channel(
-                    &mut mcap,
+                    &mut out,
                     schema::PROCESSED_SCHEMA_NAME,
                     schema::PROCESSED_SCHEMA,
                     schema::PROCESSED_TOPIC,
@@ -338,13 +309,14 @@ impl ClipWriter {
                 .map_err(io)?,
                 w,
                 h,
+                processed_capacity,
             )),
             None => None,
         };
         let telemetry_channel = if options.telemetry {
             Some(
                 json_channel(
-                    &mut mcap,
+                    &mut out,
                     schema::TELEMETRY_SCHEMA_NAME,
                     schema::TELEMETRY_SCHEMA,
                     schema::TELEMETRY_TOPIC,
@@ -357,7 +329,7 @@ impl ClipWriter {
         let scene_channel = if options.scene {
             Some(
                 json_channel(
-                    &mut mcap,
+                    &mut out,
                     schema::SCENE_SCHEMA_NAME,
                     schema::SCENE_SCHEMA,
                     schema::SCENE_TOPIC,
@@ -368,27 +340,17 @@ impl ClipWriter {
             None
         };
         if !options.metadata.is_empty() {
-            mcap.write_metadata(&mcap::records::Metadata {
-                name: CLIP_METADATA_NAME.to_string(),
-                metadata: options.metadata.clone(),
-            })
-            .map_err(io)?;
+            out.write_metadata(CLIP_METADATA_NAME, &options.metadata)
+                .map_err(io)?;
         }
-        let processed_bytes = options
-            .processed
-            .map_or(0, |(w, h)| schema::processed_message_capacity(w, h));
         // Schemas, channels and metadata to the OS now: a clip killed before its first chunk
         // closes still opens (with no frames).
-        mcap.flush().map_err(io)?;
-        let durable_end = (&*file)
-            .stream_position()
-            .map_err(|e| ClipError::Io(format!("{}: {e}", path.display())))?;
+        out.flush().map_err(io)?;
+        let durable_end = out.position();
         Ok(ClipWriter {
-            mcap,
-            file,
-            closed,
+            out,
             policy,
-            chunk_size: options.chunk_size.max(1),
+            chunk_size,
             chunk_bytes: 0,
             chunk_started: None,
             durable_end,
@@ -396,13 +358,14 @@ impl ClipWriter {
             synced_frames: 0,
             last_sync: Instant::now(),
             failure: None,
+            finished: false,
             path: path.to_path_buf(),
             format,
             raw_channel,
+            raw_capacity,
             processed_channel,
             telemetry_channel,
             scene_channel,
-            bytes: Vec::with_capacity(schema::raw_message_capacity(&format).max(processed_bytes)),
             text: String::with_capacity(4096),
             since_flush: 0,
             frames: 0,
@@ -413,13 +376,10 @@ impl ClipWriter {
     /// Stops the writer after a failed write: classifies the error, cuts the file back to the
     /// last complete chunk and closes it there (best effort), and returns the error every
     /// later call repeats.
-    fn fail(&mut self, e: mcap::McapError) -> ClipError {
-        let kind = match &e {
-            mcap::McapError::Io(io) => WriteFailureKind::of(io),
-            _ => WriteFailureKind::WriteFailed,
-        };
-        self.closed.store(true, Ordering::Relaxed);
-        let kept = match close_after_failure(&self.file, self.durable_end) {
+    fn fail(&mut self, e: io::Error) -> ClipError {
+        let kind = WriteFailureKind::of(&e);
+        self.finished = true;
+        let kept = match close_after_failure(self.out.file(), self.durable_end) {
             Ok(()) => format!(
                 "the file is closed after the last complete chunk and holds {} frames",
                 self.durable_frames
@@ -430,11 +390,10 @@ impl ClipWriter {
             ),
         };
         let err = ClipError::Io(format!(
-            "{}: {} after {} frames ({}); recording stopped, {kept}",
+            "{}: {} after {} frames ({e}); recording stopped, {kept}",
             self.path.display(),
             kind.name(),
             self.frames,
-            describe(&e),
         ));
         self.failure = Some((kind, err.clone()));
         err
@@ -447,21 +406,16 @@ impl ClipWriter {
         }
     }
 
-    /// Writes one message (from `bytes`, or `text` for the JSON channels) to the open chunk and
-    /// closes the chunk if it is full or old.
-    fn put(&mut self, channel_id: u16, timestamp_ns: u64, msg: Msg) -> Result<(), ClipError> {
-        let header = self.header(channel_id, timestamp_ns);
-        let data = match msg {
-            Msg::Raw | Msg::Bytes => &self.bytes[..],
-            Msg::Text => self.text.as_bytes(),
+    /// After a message of `len` data bytes was written (or failed to be): counts it and closes
+    /// the chunk if it is full or old.
+    fn written(&mut self, r: io::Result<usize>, raw: bool) -> Result<(), ClipError> {
+        let len = match r {
+            Ok(len) => len as u64,
+            Err(e) => return Err(self.fail(e)),
         };
-        let len = data.len() as u64;
-        if let Err(e) = self.mcap.write_to_known_channel(&header, data) {
-            return Err(self.fail(e));
-        }
         self.chunk_bytes += len;
         self.chunk_started.get_or_insert_with(Instant::now);
-        if matches!(msg, Msg::Raw) {
+        if raw {
             self.frames += 1;
             self.since_flush += 1;
         }
@@ -479,14 +433,10 @@ impl ClipWriter {
         }
     }
 
-    fn header(&mut self, channel_id: u16, timestamp_ns: u64) -> MessageHeader {
+    /// The next message sequence number (1, 2, ...; per clip, over every channel).
+    fn next_seq(&mut self) -> u32 {
         self.message_seq = self.message_seq.wrapping_add(1);
-        MessageHeader {
-            channel_id,
-            sequence: self.message_seq,
-            log_time: timestamp_ns,
-            publish_time: timestamp_ns,
-        }
+        self.message_seq
     }
 
     /// Appends one raw frame (its size must be the clip's).
@@ -502,13 +452,19 @@ impl ClipWriter {
             )));
         }
         self.check_failed()?;
-        schema::encode_raw(frame.format(), frame.data(), info, &mut self.bytes);
-        self.put(self.raw_channel, info.meta.timestamp_ns, Msg::Raw)
+        let seq = self.next_seq();
+        let t = info.meta.timestamp_ns;
+        let r = self
+            .out
+            .message_with(self.raw_channel, seq, t, t, self.raw_capacity, |buf| {
+                schema::append_raw(frame.format(), frame.data(), info, buf)
+            });
+        self.written(r, true)
     }
 
     /// Appends one processed frame: packed 8-bit RGB of the size given in the options.
     pub fn write_processed(&mut self, rgb: &[u8], timestamp_ns: u64) -> Result<(), ClipError> {
-        let Some((id, w, h)) = self.processed_channel else {
+        let Some((id, w, h, capacity)) = self.processed_channel else {
             return Err(ClipError::Format(format!(
                 "{}: the clip was created without the processed channel",
                 self.path.display()
@@ -523,8 +479,22 @@ impl ClipWriter {
             )));
         }
         self.check_failed()?;
-        schema::encode_processed(rgb, w, h, timestamp_ns, &mut self.bytes);
-        self.put(id, timestamp_ns, Msg::Bytes)
+        let seq = self.next_seq();
+        let r = self
+            .out
+            .message_with(id, seq, timestamp_ns, timestamp_ns, capacity, |buf| {
+                schema::append_processed(rgb, w, h, timestamp_ns, buf)
+            });
+        self.written(r, false)
+    }
+
+    /// Appends one JSON message from `self.text`.
+    fn write_text(&mut self, id: u16, timestamp_ns: u64) -> Result<(), ClipError> {
+        let seq = self.next_seq();
+        let r = self
+            .out
+            .message(id, seq, timestamp_ns, timestamp_ns, self.text.as_bytes());
+        self.written(r, false)
     }
 
     /// Appends one telemetry message.
@@ -537,7 +507,7 @@ impl ClipWriter {
         };
         self.check_failed()?;
         schema::encode_telemetry(t, &mut self.text);
-        self.put(id, t.timestamp_ns, Msg::Text)
+        self.write_text(id, t.timestamp_ns)
     }
 
     /// Appends one scene-truth message.
@@ -550,23 +520,20 @@ impl ClipWriter {
         };
         self.check_failed()?;
         schema::encode_scene(s, &mut self.text);
-        self.put(id, s.timestamp_ns, Msg::Text)
+        self.write_text(id, s.timestamp_ns)
     }
 
     /// Closes the current chunk and hands the file to the OS (and syncs it if the policy says
     /// so): everything written so far survives a killed process from here on.
     pub fn flush(&mut self) -> Result<(), ClipError> {
         self.check_failed()?;
-        if let Err(e) = self.mcap.flush() {
+        if let Err(e) = self.out.close_chunk().and_then(|()| self.out.flush()) {
             return Err(self.fail(e));
         }
         self.since_flush = 0;
         self.chunk_bytes = 0;
         self.chunk_started = None;
-        match (&*self.file).stream_position() {
-            Ok(end) => self.durable_end = end,
-            Err(e) => return Err(self.fail(mcap::McapError::Io(e))),
-        }
+        self.durable_end = self.out.position();
         self.durable_frames = self.frames;
         let sync = match self.policy.sync {
             SyncPolicy::Never => false,
@@ -580,8 +547,8 @@ impl ClipWriter {
     }
 
     fn sync_now(&mut self) -> Result<(), ClipError> {
-        if let Err(e) = self.file.sync_data() {
-            return Err(self.fail(mcap::McapError::Io(e)));
+        if let Err(e) = self.out.file().sync_data() {
+            return Err(self.fail(e));
         }
         self.last_sync = Instant::now();
         self.synced_frames = self.durable_frames;
@@ -640,36 +607,48 @@ impl ClipWriter {
     /// [`SyncPolicy::Never`]). Returns the raw frame count. After a failed write it returns
     /// that failure (the file was already closed after the last complete chunk).
     pub fn finish(mut self) -> Result<u64, ClipError> {
+        self.finish_inner()
+    }
+
+    fn finish_inner(&mut self) -> Result<u64, ClipError> {
         self.flush()?;
-        if let Err(e) = self.mcap.finish() {
-            return Err(self.fail(e));
-        }
-        let (frames, durable_end, durable_frames) =
-            (self.frames, self.durable_end, self.durable_frames);
-        let (path, file, closed) = (
-            self.path.clone(),
-            Arc::clone(&self.file),
-            self.closed.clone(),
-        );
+        self.finished = true;
         let sync = self.policy.sync != SyncPolicy::Never;
-        let mut inner = self.mcap.into_inner();
-        let done = inner
-            .flush()
-            .and_then(|()| if sync { file.sync_all() } else { Ok(()) });
+        let done = self.out.finish().and_then(|()| {
+            if sync {
+                self.out.file().sync_all()
+            } else {
+                Ok(())
+            }
+        });
         match done {
-            Ok(()) => Ok(frames),
+            Ok(()) => Ok(self.frames),
             Err(e) => {
-                closed.store(true, Ordering::Relaxed);
-                let kept = match close_after_failure(&file, durable_end) {
-                    Ok(()) => format!("the file is closed and holds all {durable_frames} frames"),
+                let kept = match close_after_failure(self.out.file(), self.durable_end) {
+                    Ok(()) => format!(
+                        "the file is closed and holds all {} frames",
+                        self.durable_frames
+                    ),
                     Err(s) => format!("closing the file failed too ({s})"),
                 };
-                Err(ClipError::Io(format!(
+                let kind = WriteFailureKind::of(&e);
+                let err = ClipError::Io(format!(
                     "{}: {} while writing the summary ({e}); {kept}",
-                    path.display(),
-                    WriteFailureKind::of(&e).name()
-                )))
+                    self.path.display(),
+                    kind.name()
+                ));
+                self.failure = Some((kind, err.clone()));
+                Err(err)
             }
+        }
+    }
+}
+
+/// Dropping an unfinished writer finishes the clip (summary, footer), ignoring errors.
+impl Drop for ClipWriter {
+    fn drop(&mut self) {
+        if !self.finished && self.failure.is_none() {
+            let _ = self.finish_inner();
         }
     }
 }
@@ -681,12 +660,4 @@ fn close_after_failure(file: &File, end: u64) -> io::Result<()> {
     file.set_len(end)?;
     file.write_all_at(&closing_records(), end)?;
     file.sync_all()
-}
-
-/// Which buffer a message is in, and whether it is a raw frame.
-#[derive(Clone, Copy)]
-enum Msg {
-    Raw,
-    Bytes,
-    Text,
 }
