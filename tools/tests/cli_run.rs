@@ -2,7 +2,8 @@
 //! size, rate); latency and drop accounting under an artificially slow sink (the hidden test
 //! aid `--sink-delay-ms`); the framebuffer sink on a file holds the same pixels as the PNG
 //! sink; `--record` writes the raw, processed and telemetry channels; `--config RUN.toml`
-//! sets options and flags override it; bad input (an unknown source scheme, a config with an
+//! sets options and flags override it; every sink and the recorder allocate nothing per frame
+//! (the run's own counting allocator, `allocations_per_frame`); bad input (an unknown source scheme, a config with an
 //! unknown key or a wrong type, `--frames 0`, a zero exposure) exits 2 naming the problem.
 
 mod common;
@@ -276,6 +277,57 @@ fn run_records_raw_processed_and_telemetry() {
     let (_, out, _) = run(&["inspect", s(&raw_only), "--json"]);
     let i: serde_json::Value = serde_json::from_str(&out).unwrap();
     assert_eq!(i["channels"], serde_json::json!({"/mesopic/raw": 3}));
+}
+
+#[test]
+fn every_sink_and_the_recorder_allocate_nothing_per_frame() {
+    let d = dir("alloc");
+    let png = d.join("png/");
+    let y4m = d.join("o.y4m");
+    let fb = format!("fb:{}?format=rgb565&size=96x64", s(&d.join("fb.raw")));
+    for (k, display) in [
+        "none".to_string(),
+        format!("png:{}", s(&png)),
+        format!("y4m:{}", s(&y4m)),
+        fb,
+    ]
+    .iter()
+    .enumerate()
+    {
+        let clip = d.join(format!("rec{k}.mcap"));
+        let (v, err) = run_json(&[
+            "run",
+            "--source",
+            "sim:chart",
+            "--size",
+            "96x64",
+            "--bracket",
+            "0.001,0.004,0.016",
+            "--pace",
+            "fast",
+            "--threads",
+            "1",
+            "--frames",
+            "150",
+            "--display",
+            display,
+            "--record",
+            s(&clip),
+            "--record-processed",
+            "--record-telemetry",
+            "--json",
+        ]);
+        let per_frame = v["allocations_per_frame"]
+            .as_f64()
+            .unwrap_or_else(|| panic!("{display}: no allocations_per_frame: {v}"));
+        // 140 frames after the warm-up: an allocation per frame anywhere (sink, recorder,
+        // pipeline) would give at least 1. What remains is the once-a-second status line
+        // (a few allocations each): at most a handful over the whole run.
+        assert!(
+            per_frame * 140.0 <= 8.0,
+            "{display}: {per_frame} allocations per frame: {err}"
+        );
+    }
 }
 
 #[test]

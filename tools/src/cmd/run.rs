@@ -897,6 +897,9 @@ pub fn run(args: &RunArgs) -> Result<(), CmdError> {
         }
         Ok(())
     });
+    // Read before the sinks and the recording finish: writing a clip's summary allocates,
+    // once per clip, and is not a per-frame cost.
+    let allocations_per_frame = allocs.per_frame();
     // Finish the sinks and the recording whatever happened, then report.
     let sink_done = sink.finish();
     let was_recording = clips.is_recording();
@@ -924,7 +927,6 @@ pub fn run(args: &RunArgs) -> Result<(), CmdError> {
     let (lc, lr) = last.map_or((f64::NAN, f64::NAN), |r| (r.state.cones, r.state.rods));
     let (gc, gr) = last.map_or((f64::NAN, f64::NAN), |r| (r.goal.cones, r.goal.rods));
     let (lat_mean, lat_max) = latency.mean_max_ms();
-    let allocations_per_frame = allocs.per_frame();
     if args.json {
         let j = serde_json::json!({
             "source": label,
