@@ -25,7 +25,8 @@
 //!
 //! Slicing per row ([`ToneMap::gains_row`]): the grid is first interpolated to the row (one
 //! x-z slice, linear in y), then each pixel interpolates the four (sum, count) pairs around
-//! it in x and z, with AVX2 gathers where the CPU has them. [`Durand::base_row`] (trilinear
+//! it in x and z (with AVX2: 16-byte loads of each pixel's two (sum, count) pairs and a
+//! transpose, `quads`). [`Durand::base_row`] (trilinear
 //! in the grid itself) is the per-pixel reference, and what `Isa::Scalar` runs.
 //!
 //! "Image size" is the larger side (1320 x 736: sigma 26.4 px). `min_base` and `max_base` are
@@ -123,9 +124,10 @@ impl DurandParams {
     }
 }
 
-/// One thread's splat: its grid and its rows.
+/// One thread's splat: its grid, its rows and its row of cell indices.
 struct SplatJob<'a> {
     grid: &'a mut [f32],
+    idx: &'a mut [u32],
     rows: std::ops::Range<usize>,
 }
 
@@ -149,12 +151,16 @@ pub struct Durand {
     /// Per-thread splat grids (pairs value, count), then the summed raw grid and two blur
     /// buffers.
     splats: Vec<Vec<f32>>,
+    /// Per thread: one sample row's grid index (value slot) per sample, `u32::MAX` where
+    /// the sample takes no part.
+    splat_idx: Vec<Vec<u32>>,
+    /// The nearest spatial cell of every sample column (every `splat_step`-th column).
+    col_near_samp: Vec<u32>,
     raw: Vec<f32>,
     blur_a: Vec<f32>,
     blur_b: Vec<f32>,
-    /// Nearest spatial cell of every column / row (splat), and the lower cell and weight
-    /// (slice).
-    col_near: Vec<u32>,
+    /// Nearest spatial cell of every row (splat), and the lower cell and weight of every
+    /// column (slice).
     row_near: Vec<u32>,
     col_lo: Vec<u32>,
     col_w: Vec<f32>,
@@ -204,10 +210,13 @@ impl Durand {
             gz: 1 + 2 * PAD,
             lo: 0.0,
             splats: (0..threads).map(|_| vec![0.0; size]).collect(),
+            splat_idx: (0..threads)
+                .map(|_| vec![0; width.div_ceil(params.splat_step)])
+                .collect(),
+            col_near_samp: (0..width).step_by(params.splat_step).map(near).collect(),
             raw: vec![0.0; size],
             blur_a: vec![0.0; size],
             blur_b: vec![0.0; size],
-            col_near: (0..width).map(near).collect(),
             row_near: (0..height).map(near).collect(),
             col_lo: (0..width)
                 .map(|x| (x as f32 * inv).floor() as u32 + PAD as u32)
@@ -415,9 +424,48 @@ fn slice_base_generic(
     }
 }
 
-/// [`slice_pixel`] on a row with AVX2 gathers: eight pixels' eight (sum, count) values in
-/// eight gather instructions (the loads are what a pixel costs here; auto-vectorisation
-/// would insert them one lane at a time).
+/// The four consecutive slice values `(a0, b0, a1, b1)` at `p + idx[k] + off` of eight pixels
+/// `k`, transposed into four vectors: eight 16-byte loads, two 4x4 transposes (cheaper than
+/// four gathers, which cost about five cycles each).
+///
+/// # Safety
+/// The CPU must have AVX2; every `idx[k] + off + 4` must be within the slice at `p`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn quads(
+    p: *const f32,
+    idx: &[u32; 8],
+    off: usize,
+) -> (
+    std::arch::x86_64::__m256,
+    std::arch::x86_64::__m256,
+    std::arch::x86_64::__m256,
+    std::arch::x86_64::__m256,
+) {
+    use std::arch::x86_64::*;
+    // SAFETY: the caller's bounds.
+    unsafe {
+        let ld = |k: usize| _mm_loadu_ps(p.add(idx[k] as usize + off));
+        // Pixel k in the low lane, pixel k + 4 in the high one.
+        let y: [__m256; 4] = std::array::from_fn(|k| {
+            _mm256_insertf128_ps::<1>(_mm256_castps128_ps256(ld(k)), ld(k + 4))
+        });
+        let t0 = _mm256_unpacklo_ps(y[0], y[1]);
+        let t1 = _mm256_unpackhi_ps(y[0], y[1]);
+        let t2 = _mm256_unpacklo_ps(y[2], y[3]);
+        let t3 = _mm256_unpackhi_ps(y[2], y[3]);
+        (
+            _mm256_shuffle_ps::<0x44>(t0, t2),
+            _mm256_shuffle_ps::<0xee>(t0, t2),
+            _mm256_shuffle_ps::<0x44>(t1, t3),
+            _mm256_shuffle_ps::<0xee>(t1, t3),
+        )
+    }
+}
+
+/// [`slice_pixel`] on a row with AVX2: eight pixels' eight (sum, count) values by sixteen
+/// 16-byte loads and two transposes ([`quads`]; the loads are what a pixel costs here).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 unsafe fn slice_base_avx2(
@@ -432,8 +480,9 @@ unsafe fn slice_base_avx2(
     let w = log.len().min(out.len()).min(col_lo.len()).min(col_w.len());
     let mut x = 0;
     // SAFETY (whole block): every load and store is at x..x + 8 <= w of slices at least w
-    // long; every gathered index is < slice.len() by `slice_fits` (checked by the caller):
-    // x0 <= max_x0, z0 <= gz - 2 because fz <= zmax < gz - 1.
+    // long; every 16-byte slice load (at i and i + 2 gz) ends within slice.len() by
+    // `slice_fits` (checked by the caller): x0 <= max_x0, z0 <= gz - 2 because
+    // fz <= zmax < gz - 1.
     unsafe {
         let lo = _mm256_set1_ps(k.lo);
         let inv_r = _mm256_set1_ps(k.inv_r);
@@ -457,15 +506,10 @@ unsafe fn slice_base_avx2(
             let x0 = _mm256_loadu_si256(col_lo.as_ptr().add(x) as *const __m256i);
             let wx = _mm256_loadu_ps(col_w.as_ptr().add(x));
             let i = _mm256_add_epi32(_mm256_mullo_epi32(x0, gz2), _mm256_add_epi32(z0, z0));
-            let j = _mm256_add_epi32(i, gz2);
-            let a0 = _mm256_i32gather_ps::<4>(p, i);
-            let b0 = _mm256_i32gather_ps::<4>(p.add(1), i);
-            let a1 = _mm256_i32gather_ps::<4>(p.add(2), i);
-            let b1 = _mm256_i32gather_ps::<4>(p.add(3), i);
-            let c0 = _mm256_i32gather_ps::<4>(p, j);
-            let d0 = _mm256_i32gather_ps::<4>(p.add(1), j);
-            let c1 = _mm256_i32gather_ps::<4>(p.add(2), j);
-            let d1 = _mm256_i32gather_ps::<4>(p.add(3), j);
+            let mut ii = [0u32; 8];
+            _mm256_storeu_si256(ii.as_mut_ptr() as *mut __m256i, i);
+            let (a0, b0, a1, b1) = quads(p, &ii, 0);
+            let (c0, d0, c1, d1) = quads(p, &ii, k.gz2);
             let uz = _mm256_sub_ps(one, wz);
             let ux = _mm256_sub_ps(one, wx);
             let lerp =
@@ -562,14 +606,19 @@ impl ToneMap for Durand {
         let rows = sh.div_ceil(self.threads);
         let (gx, gz, lo, inv_r) = (self.gx, self.gz, self.lo, self.inv_sigma_r);
         let zmax = (nz - 1 + PAD) as f32;
-        let (col_near, row_near) = (&self.col_near, &self.row_near);
+        let (col_near, row_near) = (&self.col_near_samp, &self.row_near);
+        if step != self.params.splat_step || col_near.len() < sw {
+            self.empty = true;
+            return;
+        }
         let log = input.samples;
         let mut jobs: heapless::Vec<SplatJob<'_>, { bands::MAX_BANDS }> = heapless::Vec::new();
-        for (t, grid) in self.splats.iter_mut().enumerate() {
+        for (t, (grid, idx)) in self.splats.iter_mut().zip(&mut self.splat_idx).enumerate() {
             let r0 = (t * rows).min(sh);
             // Cannot fail: one job per thread, threads <= MAX_BANDS.
             let _ = jobs.push(SplatJob {
                 grid,
+                idx,
                 rows: r0..((t + 1) * rows).min(sh),
             });
         }
@@ -577,16 +626,41 @@ impl ToneMap for Durand {
             for sy in job.rows.clone() {
                 let yi = row_near[sy * step] as usize;
                 let row = &log[sy * sw..(sy + 1) * sw];
-                for (sx, &v) in row.iter().enumerate() {
-                    if !v.is_finite() {
+                let idx = &mut job.idx[..sw];
+                // The cell of every sample, in a loop that vectorises: the range coordinate is
+                // clamped to [PAD, zmax] (NaN and -inf to PAD), then rounded to the nearest
+                // cell (ties to even) by magic-number rounding (no float-to-int conversion).
+                let base = (yi * gx) as u32;
+                for ((d, &v), &cx) in idx.iter_mut().zip(row).zip(&col_near[..sw]) {
+                    let z = (v - lo) * inv_r + PAD as f32;
+                    let z = if z > PAD as f32 { z } else { PAD as f32 };
+                    let z = if z < zmax { z } else { zmax };
+                    let zi = fastmath::round_small(z);
+                    let i = ((base + cx) * gz as u32 + zi) * 2;
+                    *d = if v.is_finite() { i } else { u32::MAX };
+                }
+                // Neighbouring samples mostly fall into the same cell: add runs in registers
+                // and write a cell once per run (a read-modify-write per sample would chain
+                // every add through memory).
+                let (mut cell, mut sum, mut count) = (usize::MAX, 0.0f32, 0.0f32);
+                for (&i, &v) in idx.iter().zip(row) {
+                    if i == u32::MAX {
                         continue;
                     }
-                    let zi = ((v - lo) * inv_r + PAD as f32)
-                        .clamp(PAD as f32, zmax)
-                        .round() as usize;
-                    let i = ((yi * gx + col_near[sx * step] as usize) * gz + zi) * 2;
-                    job.grid[i] += v;
-                    job.grid[i + 1] += 1.0;
+                    let i = i as usize;
+                    if i != cell {
+                        if cell != usize::MAX {
+                            job.grid[cell] += sum;
+                            job.grid[cell + 1] += count;
+                        }
+                        (cell, sum, count) = (i, 0.0, 0.0);
+                    }
+                    sum += v;
+                    count += 1.0;
+                }
+                if cell != usize::MAX {
+                    job.grid[cell] += sum;
+                    job.grid[cell + 1] += count;
                 }
             }
         });

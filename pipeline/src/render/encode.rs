@@ -1,46 +1,133 @@
 //! The display encoder: linear display RGB in [0, 1] to 8-bit codes through the display's
-//! transfer function (sRGB, a power law, or linear), by table lookup.
+//! transfer function (sRGB, a power law, or linear), by a table indexed by the bits of the
+//! f32 value, with no square root, search or conversion on the way.
 //!
-//! The table is indexed by the square root of the linear value: entry `i` of `2^LUT_BITS + 1`
-//! holds the code of the linear value `(i / 2^LUT_BITS)^2`. `u = sqrt(v)` becomes the index as
-//! an unsigned fixed-point number with `LUT_BITS` fractional bits (`fixed::types::U18F14`,
-//! rounded to nearest): the index is the number's bits, so the mapping is exact, documented
-//! and identical on every CPU. Values are clamped to [0, 1] first (NaN counts as 0).
+//! For positive floats the order of the bit patterns is the order of the values, so the table
+//! cuts `[0, 1]` into cells of `2^shift` consecutive bit patterns (a cell is a fixed share of
+//! an octave: `2^(23 - shift)` cells per octave, 128 for sRGB). Each cell's entry holds the
+//! code of the cell's first value and the low bits of the first value in the cell that
+//! rounds to the next code (or `2^shift`: none). The code of `v` is then
 //!
-//! Why the square root: a power law `v^(1/gamma)` has an unbounded slope at 0, so a table
-//! uniform in `v` loses the darkest codes; in `u` the slope of every transfer here is bounded
-//! (sRGB: `d/du 12.92 u^2 <= 1.4` on its toe, then at most 1.1; gamma 2.2: `0.91 u^-0.09`,
-//! at most 2.2 at the first step). Why 14 bits: half a table step then moves the encoded
-//! value by at most 2.2 * 255 / 2^15 = 0.02 code, so a table code differs from the exact
-//! rounding by at most one, and only where the exact value sits within 0.02 of a half code.
-//! The table is 16 KiB, resident in L1/L2 next to the row being encoded.
-
-use fixed::types::U18F14;
+//! ```text
+//! e    = table[(bits(v) >> shift) - first + 1]
+//! code = (e >> 24) + (bits(v) & (2^shift - 1) >= (e & 0xff_ffff))
+//! ```
+//!
+//! which is exactly `round(255 * transfer(v))` (computed in f64) for every f32 `v`: the table
+//! is built with the shift at which no cell holds more than one code step (the encoder's
+//! slope per octave is bounded: sRGB moves at most `255 * 1.055 / 2.4 * ln 2 = 78` codes per
+//! octave, so 128 cells of an octave hold at most one step each), and each threshold is found
+//! by bisection on the bit patterns. Values are clamped to [0, 1] first (NaN counts as 0).
+//! Every value below the first cell encodes to 0 (entry 0, a cell with no step). sRGB needs
+//! 13 octaves (codes are 0 below 1.5e-4): 1635 entries, 6.4 KiB, resident in L1 next to the row
+//! being encoded; the vector encoder reads it with one AVX2 gather per 8 values.
 
 use super::display::Transfer;
 
-/// Fractional bits of the table index (see the module docs for why 14).
-pub const LUT_BITS: u32 = 14;
-/// Number of table entries: every multiple of `2^-LUT_BITS` in [0, 1].
-pub const LUT_LEN: usize = (1 << LUT_BITS) + 1;
+/// Bit pattern of 1.0f32: the top of the table.
+const ONE_BITS: u32 = 0x3f80_0000;
+/// Coarsest cell (in bit patterns, as a shift): 2^16 patterns = 128 cells per octave, enough
+/// for sRGB and gamma 2.2 (at most 0.9 code per cell); finer for steeper transfers.
+const COARSEST_SHIFT: u32 = 16;
+/// Finest cell tried (2^4 patterns: 2^19 cells per octave; only a gamma below about 0.005
+/// would need more, and then the codes are within one of exact).
+const FINEST_SHIFT: u32 = 4;
+/// Entry value of "no step in this cell": above every low-bits value (`2^shift`) at any shift.
+const NO_STEP: u32 = 0x00ff_ffff;
 
 /// Linear [0, 1] -> 8-bit code through a transfer function.
 #[derive(Debug, Clone)]
 pub struct Encoder {
-    lut: Box<[u8; LUT_LEN]>,
+    /// The cells (see the module docs): entry 0 is the "below the table" cell (code 0, no
+    /// step), entry `1 + i` the cell of bit patterns `(first + i) << shift ..`.
+    table: Box<[u32]>,
+    shift: u32,
+    first: u32,
     transfer: Transfer,
+}
+
+/// The exact 8-bit code of a linear value (f64 transfer, round to nearest).
+fn exact_code(t: Transfer, v: f32) -> u32 {
+    let v = if v > 0.0 { v.min(1.0) } else { 0.0 };
+    (t.encode(f64::from(v)) * 255.0).round() as u32
 }
 
 impl Encoder {
     /// Builds the table for `transfer` (made once; [`Encoder::encode`] allocates nothing).
     pub fn new(transfer: Transfer) -> Encoder {
-        let n = (LUT_LEN - 1) as f64;
-        let mut lut = Box::new([0u8; LUT_LEN]);
-        for (i, v) in lut.iter_mut().enumerate() {
-            let u = i as f64 / n;
-            *v = (transfer.encode(u * u) * 255.0).round() as u8;
+        // The coarsest cells at which no cell holds two code steps.
+        (FINEST_SHIFT + 1..=COARSEST_SHIFT)
+            .rev()
+            .find_map(|shift| Self::build(transfer, shift))
+            // Only a gamma below about 0.005 gets here: its finest table takes the first step
+            // of each cell (codes within one of exact).
+            .unwrap_or_else(|| Self::build_lossy(transfer, FINEST_SHIFT))
+    }
+
+    /// The table at `shift`, or `None` when some cell holds more than one code step.
+    fn build(transfer: Transfer, shift: u32) -> Option<Encoder> {
+        let e = Self::build_lossy(transfer, shift);
+        let code = |bits: u32| exact_code(transfer, f32::from_bits(bits));
+        let last = ONE_BITS >> shift;
+        for c in e.first..=last {
+            let lo = c << shift;
+            let hi = (lo | ((1 << shift) - 1)).min(ONE_BITS);
+            if code(hi) > code(lo) + 1 {
+                return None;
+            }
         }
-        Encoder { lut, transfer }
+        Some(e)
+    }
+
+    /// The table at `shift`, each cell with its first code step only.
+    fn build_lossy(transfer: Transfer, shift: u32) -> Encoder {
+        let code = |bits: u32| exact_code(transfer, f32::from_bits(bits));
+        let last = ONE_BITS >> shift;
+        // The first cell: the highest cell start below which every value encodes to 0 (the
+        // code is monotonic in the bit pattern: bisect over cells).
+        let (mut lo, mut hi) = (0u32, last);
+        if code(0) != 0 {
+            hi = 0;
+        }
+        // Invariant: every value below cell `lo` codes 0; cell `hi + 1` does not qualify.
+        while lo < hi {
+            let mid = (lo + hi).div_ceil(2);
+            if code((mid << shift) - 1) == 0 {
+                lo = mid;
+            } else {
+                hi = mid - 1;
+            }
+        }
+        let first = lo;
+        let mut table = Vec::with_capacity((last - first + 2) as usize);
+        table.push(NO_STEP);
+        for c in first..=last {
+            let start = c << shift;
+            let end = (start | ((1 << shift) - 1)).min(ONE_BITS);
+            let (c0, c1) = (code(start), code(end));
+            let thr = if c1 == c0 {
+                NO_STEP
+            } else {
+                // Smallest pattern in (start, end] whose code exceeds c0.
+                let (mut a, mut b) = (start, end);
+                while b - a > 1 {
+                    let m = a + (b - a) / 2;
+                    if code(m) > c0 {
+                        b = m;
+                    } else {
+                        a = m;
+                    }
+                }
+                b - start
+            };
+            table.push((c0 << 24) | thr);
+        }
+        Encoder {
+            table: table.into_boxed_slice(),
+            shift,
+            first,
+            transfer,
+        }
     }
 
     /// The transfer function of the table.
@@ -48,26 +135,30 @@ impl Encoder {
         self.transfer
     }
 
-    /// The table: entry `i` is the code of the linear value `(i / 2^LUT_BITS)^2`.
-    pub fn table(&self) -> &[u8; LUT_LEN] {
-        &self.lut
+    /// The table's parts for the vector encoders: the entries, the cell shift and the first
+    /// cell (see the module docs).
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+    pub(crate) fn parts(&self) -> (&[u32], u32, u32) {
+        (&self.table, self.shift, self.first)
     }
 
-    /// The table index of a linear value: `round(sqrt(clamp(v, 0, 1)) * 2^LUT_BITS)` as
-    /// fixed point.
+    /// The table entry index of a linear value (clamped to [0, 1], NaN as 0) and its low
+    /// bits, the two numbers the vector encoders compute per lane.
     #[inline(always)]
-    pub fn index(v: f32) -> usize {
-        // max/min (not clamp) so NaN becomes 0 instead of propagating.
-        #[allow(clippy::manual_clamp)]
-        let v = v.max(0.0).min(1.0);
-        U18F14::from_num(v.sqrt()).to_bits() as usize
+    pub fn cell(&self, v: f32) -> (usize, u32) {
+        let v = if v > 0.0 { v } else { 0.0 };
+        let v = if v < 1.0 { v } else { 1.0 };
+        let bits = v.to_bits();
+        let c = ((bits >> self.shift) as i32 - self.first as i32 + 1).max(0) as usize;
+        (c.min(self.table.len() - 1), bits & ((1 << self.shift) - 1))
     }
 
     /// The 8-bit code of a linear value.
     #[inline(always)]
     pub fn encode(&self, v: f32) -> u8 {
-        // `index` is at most 2^LUT_BITS = LUT_LEN - 1.
-        self.lut[Self::index(v).min(LUT_LEN - 1)]
+        let (c, low) = self.cell(v);
+        let e = self.table[c];
+        ((e >> 24) + u32::from(low >= (e & NO_STEP))) as u8
     }
 }
 
@@ -76,34 +167,61 @@ mod tests {
     use super::*;
 
     #[test]
-    fn table_codes_are_within_one_of_exact_rounding() {
-        for t in [Transfer::Srgb, Transfer::Gamma(2.2), Transfer::Linear] {
+    fn table_codes_equal_exact_rounding() {
+        for t in [
+            Transfer::Srgb,
+            Transfer::Gamma(2.2),
+            Transfer::Gamma(1.0),
+            Transfer::Gamma(0.5),
+            Transfer::Gamma(6.0),
+            Transfer::Linear,
+        ] {
             let enc = Encoder::new(t);
-            let mut off = 0usize;
+            // Uniform samples, a log sweep down to the smallest normals, and both sides of
+            // every threshold in the table (where a one-off would show first).
             let n = 200_000;
-            for i in 0..=n {
-                let v = i as f32 / n as f32;
-                let exact = (t.encode(f64::from(v)) * 255.0).round() as i32;
-                let got = i32::from(enc.encode(v));
-                assert!((got - exact).abs() <= 1, "{t:?} {v}: {got} vs {exact}");
-                off += usize::from(got != exact);
+            let uniform = (0..=n).map(|i| i as f32 / n as f32);
+            let logs = (0..30_000).map(|i| 10f32.powf(-38.0 + 38.0 * i as f32 / 30_000.0));
+            for v in uniform.chain(logs) {
+                assert_eq!(u32::from(enc.encode(v)), exact_code(t, v), "{t:?} {v}");
             }
-            // Only values within 0.02 code of a rounding boundary may differ.
-            assert!(off * 100 < n, "{t:?}: {off} of {n} differ");
+            let (table, shift, first) = enc.parts();
+            for (i, &e) in table.iter().enumerate().skip(1) {
+                let thr = e & NO_STEP;
+                if thr == NO_STEP {
+                    continue;
+                }
+                let b = ((first + i as u32 - 1) << shift) + thr;
+                for bits in [b - 1, b, b + 1] {
+                    let v = f32::from_bits(bits);
+                    assert_eq!(u32::from(enc.encode(v)), exact_code(t, v), "{t:?} {v}");
+                }
+            }
+            println!("{t:?}: {} entries, shift {shift}", table.len());
         }
+        // sRGB: 128 cells per octave from the cell holding 1.518e-4 (code 0.5) up to 1.0,
+        // plus the cell below the table: 0x3f80 - 0x391f + 2 = 1635 entries.
+        let srgb = Encoder::new(Transfer::Srgb);
+        let (table, shift, _) = srgb.parts();
+        assert_eq!((table.len(), shift), (1635, 16));
     }
 
     #[test]
     fn ends_clamps_and_nan() {
         let enc = Encoder::new(Transfer::Srgb);
         assert_eq!(enc.encode(0.0), 0);
+        assert_eq!(enc.encode(-0.0), 0);
+        assert_eq!(enc.encode(1e-30), 0);
         assert_eq!(enc.encode(1.0), 255);
         assert_eq!(enc.encode(-3.0), 0);
         assert_eq!(enc.encode(7.0), 255);
         assert_eq!(enc.encode(f32::NAN), 0);
         assert_eq!(enc.encode(f32::INFINITY), 255);
+        assert_eq!(enc.encode(f32::NEG_INFINITY), 0);
         // 18% grey is sRGB code 118 (0.4614 * 255 = 117.6).
         assert_eq!(enc.encode(0.18), 118);
-        assert_eq!(Encoder::index(0.25), 1 << (LUT_BITS - 1));
+        // The toe: code 1 from 0.5 / (12.92 * 255) = 1.518e-4 on.
+        assert_eq!(enc.encode(1.50e-4), 0);
+        assert_eq!(enc.encode(1.53e-4), 1);
     }
 }

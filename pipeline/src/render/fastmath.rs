@@ -4,34 +4,61 @@
 //! is tested against `std` for its documented error bound.
 //!
 //! Accuracy is far beyond what an 8-bit display can show: an 8-bit code is a 0.4% step, the
-//! approximations below are better than 2e-5 relative.
+//! approximations below are better than 1e-6 relative (log2: 2e-7 absolute).
 
-/// `log2(2) = 1` over `ln(2)`, i.e. `1 / ln 2`: converts natural-log series to base 2.
+use super::simd::{Ops, Plain};
+
+/// `1 / ln 2`: converts natural exponents to base 2.
 const INV_LN2: f32 = std::f32::consts::LOG2_E;
 /// `log10(2)`: converts base-2 logarithms to base 10.
 const LOG10_2: f32 = std::f32::consts::LOG10_2;
 /// `log2(10)`: converts base-10 exponents to base 2.
 const LOG2_10: f32 = std::f32::consts::LOG2_10;
 
-/// `log2(x)` for positive normal `x`, absolute error below 2e-5. Zero, negative, NaN and
-/// subnormal inputs give garbage (callers mask them first).
+/// `log2(x)` for positive normal `x`, absolute error below 2e-7 (measured 1.3e-7 in f32) plus
+/// half an f32 ulp of the result.
+/// Zero, negative, NaN and subnormal inputs give garbage (callers mask them first).
+///
+/// Division-free: `log2(1 + t) = t P(t)` with `P` a degree-7 polynomial fitted for the least
+/// maximum error on `t` in [sqrt(1/2) - 1, sqrt(2) - 1] (iteratively reweighted least squares
+/// toward the minimax fit; coefficients in [`LOG2_P`]).
 #[inline(always)]
 pub fn log2(x: f32) -> f32 {
+    log2_with::<Plain>(x)
+}
+
+/// [`log2`] with the multiply-adds of `O` (fused where the instruction set has them).
+#[inline(always)]
+pub(crate) fn log2_with<O: Ops>(x: f32) -> f32 {
     let bits = x.to_bits();
     // Exponent and mantissa: x = m * 2^e with m in [1, 2).
     let e = (((bits >> 23) & 0xff) as i32).wrapping_sub(127);
     let m = f32::from_bits((bits & 0x007f_ffff) | 0x3f80_0000);
-    // Fold m into [0.75, 1.5) so the series variable stays below 0.2 in magnitude.
-    let big = m > 1.5;
+    // Fold m into [sqrt(1/2), sqrt(2)) so that |t| stays below 0.42.
+    let big = m > std::f32::consts::SQRT_2;
     let m = if big { 0.5 * m } else { m };
     let e = if big { e.wrapping_add(1) } else { e };
-    // ln m = 2 atanh(t), t = (m - 1) / (m + 1) in [-1/7, 1/5): series to t^7, error below
-    // 2 (1/5)^9 / 9 / (1 - 1/25) = 1.2e-7 (natural log), i.e. under 2e-7 in log2.
-    let t = (m - 1.0) / (m + 1.0);
-    let t2 = t * t;
-    let series = t * (2.0 + t2 * (2.0 / 3.0 + t2 * (2.0 / 5.0 + t2 * (2.0 / 7.0))));
-    e as f32 + series * INV_LN2
+    let t = m - 1.0;
+    const P: [f32; 8] = LOG2_P;
+    let mut p = P[7];
+    for k in (0..7).rev() {
+        p = O::madd(p, t, P[k]);
+    }
+    O::madd(t, p, e as f32)
 }
+
+/// `log2(1 + t) / t` on [sqrt(1/2) - 1, sqrt(2) - 1], lowest power first (fitted as described
+/// at [`log2`]; the first is 1 / ln 2 to the fit's precision).
+const LOG2_P: [f32; 8] = [
+    1.442_694_9,
+    -0.721_352_5,
+    0.480_931_13,
+    -0.360_263_4,
+    0.286_869_3,
+    -0.248_323_98,
+    0.235_706_57,
+    -0.149_725_57,
+];
 
 /// `log10(x)` for positive normal `x` (see [`log2`]).
 #[inline(always)]
@@ -39,7 +66,7 @@ pub fn log10(x: f32) -> f32 {
     log2(x) * LOG10_2
 }
 
-/// `2^x`, relative error below 2e-6 for `x` in [-126, 127]; inputs outside are clamped to that
+/// `2^x`, relative error below 5e-7 for `x` in [-126, 127]; inputs outside are clamped to that
 /// range (so very negative inputs give about 1e-38, not 0; callers that need 0 test first).
 /// NaN counts as -126.
 ///
@@ -48,6 +75,12 @@ pub fn log10(x: f32) -> f32 {
 /// (whose saturating semantics cost a fix-up per lane) and no branch.
 #[inline(always)]
 pub fn exp2(x: f32) -> f32 {
+    exp2_with::<Plain>(x)
+}
+
+/// [`exp2`] with the multiply-adds of `O`.
+#[inline(always)]
+pub(crate) fn exp2_with<O: Ops>(x: f32) -> f32 {
     // Selects, not clamp: clamp's NaN checks would add a branch to a vectorised loop; these
     // compile to one max and one min per vector (NaN takes the lower bound).
     let x = if x > -126.0 { x } else { -126.0 };
@@ -56,20 +89,20 @@ pub fn exp2(x: f32) -> f32 {
     let n = big - ROUND_MAGIC;
     // f in [-0.5, 0.5].
     let f = x - n;
-    // 2^f = e^(f ln 2), |f ln 2| <= 0.347: Taylor series to degree 6, truncation error
-    // 0.347^7 / 7! = 1.2e-7 relative.
-    let y = f * std::f32::consts::LN_2;
-    // Coefficients as constants (1/k!): a division by a literal is not folded into a multiply.
-    const C: [f32; 7] = [
-        1.0,
-        1.0,
-        0.5,
-        1.0 / 6.0,
-        1.0 / 24.0,
-        1.0 / 120.0,
-        1.0 / 720.0,
+    // 2^f on [-0.5, 0.5]: a degree-5 polynomial fitted for the least maximum relative error
+    // (iteratively reweighted least squares toward the minimax fit): 2.2e-7 measured in f32.
+    const C: [f32; 6] = [
+        1.000_000_1,
+        0.693_146_94,
+        0.240_221_2,
+        0.055_507_123,
+        0.009_675_545,
+        0.001_327_673_8,
     ];
-    let p = C[0] + y * (C[1] + y * (C[2] + y * (C[3] + y * (C[4] + y * (C[5] + y * C[6])))));
+    let mut p = C[5];
+    for k in (0..5).rev() {
+        p = O::madd(p, f, C[k]);
+    }
     // The integer n sits in the low bits of `big`: n + 127 is the biased exponent (1..=254).
     let e = (big.to_bits() as i32)
         .wrapping_sub(ROUND_MAGIC_BITS)
@@ -114,10 +147,28 @@ pub fn exp(x: f32) -> f32 {
     exp2(x * INV_LN2)
 }
 
+/// [`exp`] with the multiply-adds of `O`.
+#[inline(always)]
+pub(crate) fn exp_with<O: Ops>(x: f32) -> f32 {
+    exp2_with::<O>(x * INV_LN2)
+}
+
 /// `x^p` for positive normal `x` (see [`log2`], [`exp2`]).
 #[inline(always)]
 pub fn powf(x: f32, p: f32) -> f32 {
     exp2(p * log2(x))
+}
+
+/// [`powf`] with the multiply-adds of `O`.
+#[inline(always)]
+pub(crate) fn powf_with<O: Ops>(x: f32, p: f32) -> f32 {
+    exp2_with::<O>(p * log2_with::<O>(x))
+}
+
+/// [`log10`] with the multiply-adds of `O`.
+#[inline(always)]
+pub(crate) fn log10_with<O: Ops>(x: f32) -> f32 {
+    log2_with::<O>(x) * LOG10_2
 }
 
 #[cfg(test)]
@@ -136,12 +187,15 @@ mod tests {
         let mut worst = 0.0f64;
         for x in points() {
             let want = f64::from(x).log2();
-            let err = (f64::from(log2(x)) - want).abs();
+            // Beyond the polynomial's error, the f32 sum `e + t P(t)` rounds to half an ulp
+            // of the result (3.8e-6 at log2 = 100).
+            let err =
+                (f64::from(log2(x)) - want).abs() - 0.5 * f64::from(f32::EPSILON) * want.abs();
             worst = worst.max(err);
             let err10 = (f64::from(log10(x)) - f64::from(x).log10()).abs();
             assert!(err10 < 1e-5, "log10({x}) off by {err10}");
         }
-        assert!(worst < 2e-5, "log2 worst error {worst}");
+        assert!(worst < 2e-7, "log2 worst error {worst}");
         // Exact at powers of two.
         for e in -120..120 {
             assert_eq!(log2(2f32.powi(e)), e as f32);
@@ -157,7 +211,7 @@ mod tests {
             let rel = (f64::from(exp2(x)) / want - 1.0).abs();
             worst = worst.max(rel);
         }
-        assert!(worst < 2e-6, "exp2 worst relative error {worst}");
+        assert!(worst < 5e-7, "exp2 worst relative error {worst}");
         for i in -300..300 {
             let x = i as f32 / 10.0;
             let rel = (f64::from(exp10(x)) / 10f64.powf(f64::from(x)) - 1.0).abs();

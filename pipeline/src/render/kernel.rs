@@ -13,10 +13,16 @@
 //!   and the rod display matrix into one 3x3 matrix on the three gain-control values, the rod
 //!   saturation into one reciprocal;
 //! - the lane loops are branch-free (selects compile to blends), with
-//!   [`fastmath`] instead of libm (`exp2`, `log2`, `rsqrt` by bit tricks and short series);
+//!   [`fastmath`] instead of libm (`exp2` by magic-number rounding and a degree-5 polynomial,
+//!   `log2` by a division-free degree-8 polynomial on the mantissa, fused multiply-adds in the
+//!   AVX2 and NEON copies); every reciprocal (`s-`'s two, the rod saturation, `post`) and the
+//!   Purkinje gain control's `1 / sqrt` by the hardware estimates and a Newton step
+//!   (`simd::Ops`) instead of the divider;
+//! - the final step maps a row into planar linear rows, then encodes them with one table
+//!   gather per 8 values ([`super::encode`], AVX2) and a byte shuffle into interleaved RGB;
 //! - per block of 16 pixels, one test skips work no lane needs: `s-` when every lane is above
 //!   `t1` (1) or at/below `t0` (0), `s+` when no lane reaches `t2`, the Purkinje gain control
-//!   when no lane's rods are visible. The skipped lanes get exactly the values the full
+//!   and the rod term when no lane's rods are visible. The skipped lanes get exactly the values the full
 //!   computation gives.
 
 // Lane loops index several fixed-size arrays by the lane (reads clearer than zips of five
@@ -26,9 +32,8 @@
 
 use super::brightness::{Kernel, Mode, PurkinjeF32, Rendering, ScaleF32};
 use super::display::PixelMatrix;
-use super::encode::LUT_LEN;
 use super::fastmath;
-use super::simd::multiversion;
+use super::simd::{multiversion, multiversion_ops, Ops};
 use crate::isa::Isa;
 
 /// Pixels per block. Why 16: two AVX2 vectors (four SSE/NEON vectors) per operation, enough
@@ -103,19 +108,26 @@ pub(crate) struct Frame {
     sqrt: bool,
     goal: Rend,
     now: Option<Rend>,
+    /// Whether the two renderings have the same gain control (equal pupils: a fixed pupil,
+    /// or the same cone threshold): the current rendering then reuses the goal's `p_c`.
+    share_gain: bool,
 }
 
 impl Frame {
     pub(crate) fn new(k: &Kernel) -> Frame {
         let p = &k.goal.purkinje;
+        let goal = Rend::new(&k.goal, &k.rods);
+        let now = k.now.as_ref().map(|r| Rend::new(r, &k.rods));
+        let share_gain = now.is_some_and(|n| n.ga == goal.ga && n.gk == goal.gk && n.kl == goal.kl);
         Frame {
             mode: k.mode,
             cones: k.cones,
             inv_h: p.half_saturation.map_or(0.0, |h| 1.0 / h),
             exponent: p.exponent,
             sqrt: p.sqrt_path,
-            goal: Rend::new(&k.goal, &k.rods),
-            now: k.now.as_ref().map(|r| Rend::new(r, &k.rods)),
+            goal,
+            now,
+            share_gain,
         }
     }
 }
@@ -130,31 +142,12 @@ fn pos(v: f32) -> f32 {
     }
 }
 
-/// `s-` (Eq. 21) with one division for the two fractions of the exponent.
-#[inline(always)]
-fn minus_lane(s: &ScaleF32, x: f32) -> f32 {
-    let inside = x > s.t0 && x < s.t1;
-    // Outside lanes are evaluated at the middle (exponent 0) and then replaced.
-    let xi = if inside { x } else { s.t0 + 0.5 * s.w };
-    let (a, b) = (xi - s.t0, xi - s.t1);
-    let z = s.w * (a + b) / (a * b);
-    // Above 40 the taper is below 4e-18: 0, so no subnormal reaches the products downstream.
-    let zc = if z < 40.0 { z } else { 40.0 };
-    let taper = 1.0 / (fastmath::exp(zc) + 1.0);
-    let v = if inside && z < 40.0 { taper } else { 0.0 };
-    if x >= s.t1 {
-        1.0
-    } else {
-        v
-    }
-}
-
 /// `s+` (model.md's reading of Eq. 22).
 #[inline(always)]
-fn plus_lane(s: &ScaleF32, x: f32) -> f32 {
+fn plus_lane<O: Ops>(s: &ScaleF32, x: f32) -> f32 {
     let xm = if x > s.t2 { x } else { s.t2 };
     let u = xm * s.inv_t2;
-    let v = (1.0 + fastmath::powf(u - 1.0 + s.c, s.alpha1) - s.c_pow) / u;
+    let v = (1.0 + fastmath::powf_with::<O>(u - 1.0 + s.c, s.alpha1) - s.c_pow) / u;
     if x >= s.t2 {
         v
     } else {
@@ -162,8 +155,11 @@ fn plus_lane(s: &ScaleF32, x: f32) -> f32 {
     }
 }
 
+/// `s-` (Eq. 21) of a block: `z = w (a + b) / (a b)` with `a = x - t0`, `b = x - t1` (the two
+/// fractions of the exponent over one denominator) and `1 / (e^z + 1)`, both reciprocals by
+/// [`Ops::rcp`]. Skipped (exact 1 or 0) when every lane is above `t1` or at/below `t0`.
 #[inline(always)]
-fn minus_block(s: &ScaleF32, x: &[f32; N], out: &mut [f32; N]) {
+fn minus_block<O: Ops>(s: &ScaleF32, x: &[f32; N], out: &mut [f32; N]) {
     // Boolean reductions (no counters: the test profile's overflow checks would keep a
     // counter from vectorising).
     let (mut all_hi, mut all_lo) = (true, true);
@@ -173,18 +169,50 @@ fn minus_block(s: &ScaleF32, x: &[f32; N], out: &mut [f32; N]) {
     }
     if all_hi {
         *out = [1.0; N];
-    } else if all_lo {
+        return;
+    }
+    if all_lo {
         *out = [0.0; N];
-    } else {
-        for i in 0..N {
-            out[i] = minus_lane(s, x[i]);
-        }
+        return;
+    }
+    let mut q = [0.0f32; N];
+    let mut d = [0.0f32; N];
+    for i in 0..N {
+        let inside = x[i] > s.t0 && x[i] < s.t1;
+        // Outside lanes are evaluated at the middle (exponent 0) and then replaced.
+        let xi = if inside { x[i] } else { s.t0 + 0.5 * s.w };
+        let (a, b) = (xi - s.t0, xi - s.t1);
+        q[i] = s.w * (a + b);
+        // a > 0 > b: the product is negative; kept at least one normal away from 0 so that
+        // its reciprocal is finite.
+        let ab = a * b;
+        d[i] = if ab < -f32::MIN_POSITIVE {
+            ab
+        } else {
+            -f32::MIN_POSITIVE
+        };
+    }
+    O::rcp(&mut d);
+    let mut e = [0.0f32; N];
+    for i in 0..N {
+        let z = q[i] * d[i];
+        q[i] = z;
+        // Above 40 the taper is below 4e-18: 0, so no subnormal reaches the products
+        // downstream.
+        let zc = if z < 40.0 { z } else { 40.0 };
+        e[i] = fastmath::exp_with::<O>(zc) + 1.0;
+    }
+    O::rcp(&mut e);
+    for i in 0..N {
+        let inside = x[i] > s.t0 && x[i] < s.t1;
+        let v = if inside && q[i] < 40.0 { e[i] } else { 0.0 };
+        out[i] = if x[i] >= s.t1 { 1.0 } else { v };
     }
 }
 
 /// `s+` of a block; false when no lane reaches `t2` (all 1).
 #[inline(always)]
-fn plus_block(s: &ScaleF32, x: &[f32; N], out: &mut [f32; N]) -> bool {
+fn plus_block<O: Ops>(s: &ScaleF32, x: &[f32; N], out: &mut [f32; N]) -> bool {
     let mut any = false;
     for &v in x {
         any |= v >= s.t2;
@@ -193,7 +221,7 @@ fn plus_block(s: &ScaleF32, x: &[f32; N], out: &mut [f32; N]) -> bool {
         *out = [1.0; N];
     } else {
         for i in 0..N {
-            out[i] = plus_lane(s, x[i]);
+            out[i] = plus_lane::<O>(s, x[i]);
         }
     }
     any
@@ -235,26 +263,36 @@ impl BlockOut {
 struct Terms {
     /// Whether some lane's `s+` is not 1 (else `sp` is all 1 and kappa = post).
     plus_active: bool,
+    /// Whether the cone term is computed (false only in scotopic mode: then 0).
+    cones: bool,
+    /// Whether some lane's rod `s-` is not 0 (else `p` and `rod_lum` are 0 and the rod term
+    /// is skipped).
+    rods: bool,
     smc: [f32; N],
     sp: [f32; N],
     smr: [f32; N],
     /// `r_eff * kl . p` (the rod luminance before `s-`).
     rod_lum: [f32; N],
-    /// Eq. 27's `p_c` (zero where no lane's rods are visible).
+    /// Eq. 27's `p_c` (only where `rods`).
     p: [[f32; N]; 3],
 }
 
+/// The terms of one rendering `rd` for a block. (Built and returned by value: LLVM keeps the
+/// arrays in registers; filling a caller's struct in place measured 13% more instructions.)
 #[inline(always)]
-fn terms(
+fn terms<O: Ops>(
     f: &Frame,
     rd: &Rend,
     inp: &BlockIn<'_>,
     c: &[[f32; N]; 3],
     reff: &[f32; N],
     want_plus: bool,
+    shared_p: Option<&[[f32; N]; 3]>,
 ) -> Terms {
     let mut t = Terms {
         plus_active: false,
+        cones: f.mode != Mode::Scotopic,
+        rods: false,
         smc: [0.0; N],
         sp: [1.0; N],
         smr: [0.0; N],
@@ -262,31 +300,40 @@ fn terms(
         p: [[0.0; N]; 3],
     };
     if f.mode != Mode::Scotopic {
-        minus_block(&rd.cones, inp.y, &mut t.smc);
+        minus_block::<O>(&rd.cones, inp.y, &mut t.smc);
         if want_plus {
-            t.plus_active = plus_block(&rd.cones, inp.y, &mut t.sp);
+            t.plus_active = plus_block::<O>(&rd.cones, inp.y, &mut t.sp);
         }
     }
     if f.mode != Mode::Photopic {
-        minus_block(&rd.rods, inp.r, &mut t.smr);
+        minus_block::<O>(&rd.rods, inp.r, &mut t.smr);
         let mut seen = false;
         for &v in &t.smr {
             seen |= v != 0.0;
         }
-        if seen {
+        t.rods = seen;
+        if let (true, Some(p)) = (seen, shared_p) {
+            t.p = *p;
+        } else if seen {
             for ch in 0..3 {
                 let (ga, gk) = (rd.ga, rd.gk[ch]);
                 let p = &mut t.p[ch];
                 if f.sqrt {
                     for i in 0..N {
-                        p[i] = fastmath::rsqrt(1.0 + ga * c[ch][i] + gk * reff[i]);
+                        p[i] = 1.0 + ga * c[ch][i] + gk * reff[i];
                     }
+                    O::rsqrt(p);
                 } else {
                     for i in 0..N {
-                        p[i] = fastmath::powf(1.0 + ga * c[ch][i] + gk * reff[i], f.exponent);
+                        p[i] = fastmath::powf_with::<O>(
+                            1.0 + ga * c[ch][i] + gk * reff[i],
+                            f.exponent,
+                        );
                     }
                 }
             }
+        }
+        if seen {
             for i in 0..N {
                 t.rod_lum[i] =
                     reff[i] * (rd.kl[0] * t.p[0][i] + rd.kl[1] * t.p[1][i] + rd.kl[2] * t.p[2][i]);
@@ -299,15 +346,23 @@ fn terms(
 /// Algorithm 1 at `l(inf)` and kappa for one block. `FULL = false` computes only `lum` and
 /// `log` (the tone mapper's samples).
 #[inline(always)]
-pub(crate) fn block<const FULL: bool>(f: &Frame, inp: &BlockIn<'_>, o: &mut BlockOut) {
+pub(crate) fn block<O: Ops, const FULL: bool>(f: &Frame, inp: &BlockIn<'_>, o: &mut BlockOut) {
     let mut c = [[0.0f32; N]; 3];
     let mut reff = [0.0f32; N];
+    let mut den = [0.0f32; N];
     for i in 0..N {
         c[0][i] = pos(inp.l[i]);
         c[1][i] = pos(inp.m[i]);
         c[2][i] = pos(inp.s[i]);
         let r = pos(inp.r[i]);
-        reff[i] = r / (1.0 + r * f.inv_h);
+        reff[i] = r;
+        // At least 1; +inf held at f32::MAX so that its reciprocal is finite.
+        let dd = 1.0 + r * f.inv_h;
+        den[i] = if dd < f32::MAX { dd } else { f32::MAX };
+    }
+    O::rcp(&mut den);
+    for i in 0..N {
+        reff[i] *= den[i];
     }
     let mut ycc = [0.0f32; N];
     if f.mode != Mode::Scotopic {
@@ -316,27 +371,30 @@ pub(crate) fn block<const FULL: bool>(f: &Frame, inp: &BlockIn<'_>, o: &mut Bloc
             ycc[i] = cy[0] * inp.l[i] + cy[1] * inp.m[i] + cy[2] * inp.s[i];
         }
     }
-    let g = terms(f, &f.goal, inp, &c, &reff, FULL);
+    let g = terms::<O>(f, &f.goal, inp, &c, &reff, FULL, None);
     for i in 0..N {
         o.lum[i] = ycc[i] * g.smc[i] + g.rod_lum[i] * g.smr[i];
     }
     if FULL {
         let cm = f.cones.m;
         let k = f.goal.k;
+        // Each term only where some lane has it (the skipped one is exactly 0).
         for ch in 0..3 {
             let out = &mut o.rgb[ch];
-            if f.mode == Mode::Scotopic {
-                *out = [0.0; N];
-            } else {
+            if g.cones {
                 for i in 0..N {
                     out[i] = (cm[ch][0] * inp.l[i] + cm[ch][1] * inp.m[i] + cm[ch][2] * inp.s[i])
                         * g.smc[i];
                 }
+            } else {
+                *out = [0.0; N];
             }
-            for i in 0..N {
-                let rod =
-                    reff[i] * (k[ch][0] * g.p[0][i] + k[ch][1] * g.p[1][i] + k[ch][2] * g.p[2][i]);
-                out[i] += rod * g.smr[i];
+            if g.rods {
+                for i in 0..N {
+                    let rod = reff[i]
+                        * (k[ch][0] * g.p[0][i] + k[ch][1] * g.p[1][i] + k[ch][2] * g.p[2][i]);
+                    out[i] += rod * g.smr[i];
+                }
             }
         }
     }
@@ -345,7 +403,9 @@ pub(crate) fn block<const FULL: bool>(f: &Frame, inp: &BlockIn<'_>, o: &mut Bloc
     let mut now = None;
     if FULL {
         if let Some(rd) = &f.now {
-            let t = terms(f, rd, inp, &c, &reff, true);
+            // Equal pupils: the goal's gain control, where it computed one.
+            let shared = (f.share_gain && g.rods).then_some(&g.p);
+            let t = terms::<O>(f, rd, inp, &c, &reff, true, shared);
             let mut lum_t = [0.0f32; N];
             for i in 0..N {
                 lum_t[i] = pos(ycc[i] * t.smc[i] + t.rod_lum[i] * t.smr[i]) * t.sp[i];
@@ -353,25 +413,32 @@ pub(crate) fn block<const FULL: bool>(f: &Frame, inp: &BlockIn<'_>, o: &mut Bloc
             now = Some(lum_t);
         }
     }
+    // Most blocks have no saturated pixel (one 16-byte test).
+    let unmasked = no_mask(inp.mask);
+    if !unmasked {
+        for i in 0..N {
+            o.lum[i] = if inp.mask[i] == 0 { o.lum[i] } else { 0.0 };
+        }
+    }
     for i in 0..N {
-        let keep = inp.mask[i] == 0;
-        let lum = o.lum[i];
-        let lk = if keep { lum } else { 0.0 };
+        let lk = o.lum[i];
         let valid = (f32::MIN_POSITIVE..f32::INFINITY).contains(&lk);
         let safe_log = if lk > f32::MIN_POSITIVE {
             lk
         } else {
             f32::MIN_POSITIVE
         };
-        let lg = fastmath::log10(safe_log);
+        let lg = fastmath::log10_with::<O>(safe_log);
         o.log[i] = if valid { lg } else { f32::NEG_INFINITY };
         o.lum[i] = lk;
     }
     if FULL {
-        for i in 0..N {
-            let keep = inp.mask[i] == 0;
-            for ch in 0..3 {
-                o.rgb[ch][i] = if keep { o.rgb[ch][i] } else { 0.0 };
+        if !unmasked {
+            for i in 0..N {
+                let keep = inp.mask[i] == 0;
+                for ch in 0..3 {
+                    o.rgb[ch][i] = if keep { o.rgb[ch][i] } else { 0.0 };
+                }
             }
         }
         match &now {
@@ -387,12 +454,21 @@ pub(crate) fn block<const FULL: bool>(f: &Frame, inp: &BlockIn<'_>, o: &mut Bloc
                 }
             }
             Some(num) => {
+                // post = num / lum by [`Ops::rcp`]; the denominator held at the smallest
+                // normal (a subnormal luminance is below every threshold the log keeps).
+                let mut inv = [0.0f32; N];
                 for i in 0..N {
                     let lk = o.lum[i];
-                    let visible = lk > 0.0;
-                    let safe = if visible { lk } else { 1.0 };
-                    let post = num[i] / safe;
-                    o.post[i] = if visible { post } else { 0.0 };
+                    inv[i] = if lk > f32::MIN_POSITIVE {
+                        lk
+                    } else {
+                        f32::MIN_POSITIVE
+                    };
+                }
+                O::rcp(&mut inv);
+                for i in 0..N {
+                    let visible = o.lum[i] > 0.0;
+                    o.post[i] = if visible { num[i] * inv[i] } else { 0.0 };
                 }
                 // kappa = post / s+ (for the report), a division only where s+ is not 1.
                 if g.plus_active {
@@ -426,11 +502,24 @@ pub(crate) struct RowOut<'a> {
     pub(crate) post: &'a mut [f32],
 }
 
-/// One row's inputs (L, M, S, R, Y and the saturation mask), all of one length.
+/// One row's inputs (L, M, S, R, Y and the saturation mask), all of one length; with `yw`
+/// set, Y is not read (`lmsry[4]` may be empty) but computed as `yw[0] L + yw[1] M`.
 #[derive(Clone, Copy)]
 pub(crate) struct RowIn<'a> {
     pub(crate) lmsry: [&'a [f32]; 5],
     pub(crate) mask: &'a [u8],
+    pub(crate) yw: Option<[f32; 2]>,
+}
+
+impl RowIn<'_> {
+    /// The photopic luminance of pixel `i`.
+    #[inline(always)]
+    fn y(&self, i: usize) -> f32 {
+        match self.yw {
+            None => self.lmsry[4][i],
+            Some([a, b]) => a * self.lmsry[0][i] + b * self.lmsry[1][i],
+        }
+    }
 }
 
 /// What a row adds to the frame's report: pixels taking part, and their kappa sum.
@@ -438,6 +527,16 @@ pub(crate) struct RowIn<'a> {
 pub(crate) struct RowAcc {
     pub(crate) visible: u64,
     pub(crate) kappa_sum: f64,
+}
+
+/// Whether no lane of a block's mask is set (one OR reduction of the bytes).
+#[inline(always)]
+fn no_mask(m: &[u8; N]) -> bool {
+    let mut any = 0u8;
+    for &v in m {
+        any |= v;
+    }
+    any == 0
 }
 
 #[inline(always)]
@@ -490,20 +589,29 @@ impl Store for LogStore<'_> {
 /// Runs the block kernel on every block of the row (a padded block for the tail) and hands
 /// each result to `sink`: the body of the row drivers below.
 #[inline(always)]
-fn for_blocks<const FULL: bool, S: Store>(fr: &Frame, inp: RowIn<'_>, sink: &mut S) {
+fn for_blocks<O: Ops, const FULL: bool, S: Store>(fr: &Frame, inp: RowIn<'_>, sink: &mut S) {
     let w = inp.mask.len();
     let mut o = BlockOut::new();
     let mut x = 0;
+    let mut yc = [0.0f32; N];
     while x + N <= w {
-        let [l, m, s, r, y] = [
+        let [l, m, s, r] = [
             lanes(&inp.lmsry[0][x..x + N]),
             lanes(&inp.lmsry[1][x..x + N]),
             lanes(&inp.lmsry[2][x..x + N]),
             lanes(&inp.lmsry[3][x..x + N]),
-            lanes(&inp.lmsry[4][x..x + N]),
         ];
+        let y = match inp.yw {
+            None => lanes(&inp.lmsry[4][x..x + N]),
+            Some([a, b]) => {
+                for i in 0..N {
+                    yc[i] = a * l[i] + b * m[i];
+                }
+                &yc
+            }
+        };
         let mask: &[u8; N] = inp.mask[x..x + N].try_into().expect("N lanes");
-        block::<FULL>(
+        block::<O, FULL>(
             fr,
             &BlockIn {
                 l,
@@ -521,14 +629,17 @@ fn for_blocks<const FULL: bool, S: Store>(fr: &Frame, inp: RowIn<'_>, sink: &mut
     if x < w {
         let n = w - x;
         let mut pad = [[0.0f32; N]; 5];
-        for (p, src) in pad.iter_mut().zip(inp.lmsry) {
+        for (p, src) in pad.iter_mut().zip(&inp.lmsry[..4]) {
             p[..n].copy_from_slice(&src[x..w]);
+        }
+        for i in 0..n {
+            pad[4][i] = inp.y(x + i);
         }
         // Padding lanes are masked: they compute zeros and are not stored.
         let mut mask = [1u8; N];
         mask[..n].copy_from_slice(&inp.mask[x..w]);
         let [l, m, s, r, y] = &pad;
-        block::<FULL>(
+        block::<O, FULL>(
             fr,
             &BlockIn {
                 l,
@@ -544,29 +655,29 @@ fn for_blocks<const FULL: bool, S: Store>(fr: &Frame, inp: RowIn<'_>, sink: &mut
     }
 }
 
-multiversion! {
+multiversion_ops! {
     /// Pass 2's kernel on one row (vector; see [`reference_row`]).
-    fn full_row_simd(fr: &Frame, inp: RowIn<'_>, out: &mut RowOut<'_>) -> RowAcc {
+    fn full_row_simd<O>(fr: &Frame, inp: RowIn<'_>, out: &mut RowOut<'_>) -> RowAcc {
         let mut sink = FullStore { out, acc: RowAcc::default() };
-        for_blocks::<true, _>(fr, inp, &mut sink);
+        for_blocks::<O, true, _>(fr, inp, &mut sink);
         sink.acc
     }
 }
 
-multiversion! {
+multiversion_ops! {
     /// Pass 1's kernel on one row of samples: `log10` of the luminance at `l(inf)` (vector;
     /// see [`reference_log_row`]).
-    fn log_row_simd(fr: &Frame, inp: RowIn<'_>, log: &mut [f32]) {
-        for_blocks::<false, _>(fr, inp, &mut LogStore(log));
+    fn log_row_simd<O>(fr: &Frame, inp: RowIn<'_>, log: &mut [f32]) {
+        for_blocks::<O, false, _>(fr, inp, &mut LogStore(log));
     }
 }
 
 /// The per-pixel reference of pass 2: [`Kernel::pixel`] and the masking rules.
 pub(crate) fn reference_row(k: &Kernel, inp: RowIn<'_>, out: &mut RowOut<'_>) -> RowAcc {
     let mut acc = RowAcc::default();
-    let [l, m, s, r, y] = inp.lmsry;
+    let [l, m, s, r, _] = inp.lmsry;
     for i in 0..inp.mask.len() {
-        let o = k.pixel([l[i], m[i], s[i], r[i]], y[i]);
+        let o = k.pixel([l[i], m[i], s[i], r[i]], inp.y(i));
         let keep = inp.mask[i] == 0;
         for ch in 0..3 {
             out.rgb[ch][i] = if keep { o.hdr[ch] } else { 0.0 };
@@ -590,9 +701,9 @@ pub(crate) fn reference_row(k: &Kernel, inp: RowIn<'_>, out: &mut RowOut<'_>) ->
 
 /// The per-pixel reference of pass 1.
 pub(crate) fn reference_log_row(k: &Kernel, inp: RowIn<'_>, log: &mut [f32]) {
-    let [l, m, s, r, y] = inp.lmsry;
+    let [l, m, s, r, _] = inp.lmsry;
     for i in 0..inp.mask.len() {
-        let o = k.pixel_adapted([l[i], m[i], s[i], r[i]], y[i]);
+        let o = k.pixel_adapted([l[i], m[i], s[i], r[i]], inp.y(i));
         let lum = if inp.mask[i] == 0 { o.lum } else { 0.0 };
         log[i] = if (f32::MIN_POSITIVE..f32::INFINITY).contains(&lum) {
             fastmath::log10(lum)
@@ -658,16 +769,6 @@ pub fn gamut_map(c: [f32; 3], yw: [f32; 3], clip_high: bool) -> [f32; 3] {
     [m(c[0]), m(c[1]), m(c[2])]
 }
 
-/// The encoder's table index of a linear value, for the vector loops: the same number as
-/// [`super::encode::Encoder::index`] (clamp to [0, 1] with NaN to 0, square root, round to
-/// nearest with ties to even at 14 fractional bits) without the fixed-point conversion call.
-#[inline(always)]
-pub fn encode_index(v: f32) -> u32 {
-    let v = if v > 0.0 { v } else { 0.0 };
-    let v = if v < 1.0 { v } else { 1.0 };
-    fastmath::round_small(v.sqrt() * (1u32 << super::encode::LUT_BITS) as f32)
-}
-
 /// Per-frame constants of the final step.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub(crate) struct FinishK {
@@ -697,15 +798,15 @@ fn finish_pixel(k: &FinishK, inp: &FinishIn<'_>, x: usize, clip_high: bool) -> [
 }
 
 multiversion! {
-    /// `f_t = gain * post * dim * hdr`, gamut mapping, the saturation mask and the 8-bit
-    /// encoding of one row. `idx` is scratch of three times the row's length.
-    fn finish_rgb8_simd(k: &FinishK, inp: FinishIn<'_>, lut: &[u8; LUT_LEN], idx: &mut [u32], out: &mut [u8]) -> u64 {
+    /// `f_t = gain * post * dim * hdr`, gamut mapping and the saturation mask of one row, into
+    /// the three planar rows of `lin` (each `w` long; saturated pixels 1, the encoder's 255).
+    /// Returns the row's saturated pixels.
+    fn finish_map_simd(k: &FinishK, inp: FinishIn<'_>, lin: &mut [f32]) -> u64 {
         let w = inp.mask.len();
         let mut saturated = 0u32;
-        let (i0, rest) = idx.split_at_mut(w);
-        let (i1, i2) = rest.split_at_mut(w);
-        let i2 = &mut i2[..w];
-        let top = (LUT_LEN - 1) as u32;
+        let (l0, rest) = lin.split_at_mut(w);
+        let (l1, l2) = rest.split_at_mut(w);
+        let l2 = &mut l2[..w];
         // Blocks of N: the gamut mapping (two divisions a pixel) only runs on blocks with a
         // pixel outside the cube; it leaves in-gamut pixels bit for bit unchanged, so the
         // skip changes nothing.
@@ -737,31 +838,130 @@ multiversion! {
                 }
             }
             let mask: &[u8; N] = inp.mask[r].try_into().expect("N lanes");
+            // Most blocks have no saturated pixel: one 16-byte test, then plain stores.
+            if no_mask(mask) {
+                l0[x0..x0 + N].copy_from_slice(&c[0]);
+                l1[x0..x0 + N].copy_from_slice(&c[1]);
+                l2[x0..x0 + N].copy_from_slice(&c[2]);
+                continue;
+            }
             for i in 0..N {
                 let white = mask[i] != 0;
                 saturated = saturated.wrapping_add(u32::from(white));
-                i0[x0 + i] = if white { top } else { encode_index(c[0][i]) };
-                i1[x0 + i] = if white { top } else { encode_index(c[1][i]) };
-                i2[x0 + i] = if white { top } else { encode_index(c[2][i]) };
+                l0[x0 + i] = if white { 1.0 } else { c[0][i] };
+                l1[x0 + i] = if white { 1.0 } else { c[1][i] };
+                l2[x0 + i] = if white { 1.0 } else { c[2][i] };
             }
         }
         for x in full..w {
             let c = finish_pixel(k, &inp, x, true);
             let white = inp.mask[x] != 0;
             saturated = saturated.wrapping_add(u32::from(white));
-            i0[x] = if white { top } else { encode_index(c[0]) };
-            i1[x] = if white { top } else { encode_index(c[1]) };
-            i2[x] = if white { top } else { encode_index(c[2]) };
-        }
-        for (x, px) in out[..3 * w].chunks_exact_mut(3).enumerate() {
-            px[0] = lut[(i0[x] as usize).min(LUT_LEN - 1)];
-            px[1] = lut[(i1[x] as usize).min(LUT_LEN - 1)];
-            px[2] = lut[(i2[x] as usize).min(LUT_LEN - 1)];
+            l0[x] = if white { 1.0 } else { c[0] };
+            l1[x] = if white { 1.0 } else { c[1] };
+            l2[x] = if white { 1.0 } else { c[2] };
         }
         u64::from(saturated)
     }
 }
 
+multiversion! {
+    /// The three planar linear rows of `lin` (each `out.len() / 3` long) to interleaved 8-bit
+    /// RGB through the encoder's table (any instruction set: the index arithmetic vectorises,
+    /// the table loads are scalar).
+    fn encode_rows_auto(enc: &super::encode::Encoder, lin: &[f32], out: &mut [u8]) {
+        let w = out.len() / 3;
+        let (l0, rest) = lin.split_at(w);
+        let (l1, l2) = rest.split_at(w);
+        for (x, px) in out.chunks_exact_mut(3).enumerate() {
+            px[0] = enc.encode(l0[x]);
+            px[1] = enc.encode(l1[x]);
+            px[2] = enc.encode(l2[x]);
+        }
+    }
+}
+
+/// [`encode_rows_auto`] with AVX2: per 8 pixels and channel one gather from the table, the
+/// three codes packed into 24 interleaved bytes by one byte shuffle and one lane permute.
+///
+/// # Safety
+/// The CPU must have AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn encode_rows_avx2(enc: &super::encode::Encoder, lin: &[f32], out: &mut [u8]) {
+    use std::arch::x86_64::*;
+    let w = (out.len() / 3).min(lin.len() / 3);
+    let (table, shift, first) = enc.parts();
+    let (l0, rest) = lin.split_at(w);
+    let (l1, l2) = rest.split_at(w);
+    let mut x = 0;
+    // SAFETY (whole block): loads read x..x + 8 <= w of rows w long; the 24-byte store writes
+    // 3x..3x + 24 <= 3w; every gathered index is clamped to [0, table.len() - 1].
+    unsafe {
+        let zero = _mm256_setzero_ps();
+        let one = _mm256_set1_ps(1.0);
+        let off = _mm256_set1_epi32(first as i32 - 1);
+        let top = _mm256_set1_epi32(table.len() as i32 - 1);
+        let zi = _mm256_setzero_si256();
+        let low_mask = _mm256_set1_epi32(((1u32 << shift) - 1) as i32);
+        let thr_mask = _mm256_set1_epi32(0x00ff_ffff);
+        let sh = _mm_cvtsi32_si128(shift as i32);
+        let tp = table.as_ptr() as *const i32;
+        // Bytes 0-2 of each of the four pixels of a 128-bit lane to the lane's first 12.
+        let pick = _mm256_setr_epi8(
+            0, 1, 2, 4, 5, 6, 8, 9, 10, 12, 13, 14, -1, -1, -1, -1, 0, 1, 2, 4, 5, 6, 8, 9, 10, 12,
+            13, 14, -1, -1, -1, -1,
+        );
+        let join = _mm256_setr_epi32(0, 1, 2, 4, 5, 6, 3, 7);
+        let code = |v: __m256| -> __m256i {
+            // Clamp to [0, 1] with NaN to 0 (max/min return their second operand on NaN).
+            let v = _mm256_min_ps(_mm256_max_ps(v, zero), one);
+            let bits = _mm256_castps_si256(v);
+            let c = _mm256_sub_epi32(_mm256_srl_epi32(bits, sh), off);
+            let c = _mm256_min_epi32(_mm256_max_epi32(c, zi), top);
+            let e = _mm256_i32gather_epi32::<4>(tp, c);
+            let low = _mm256_and_si256(bits, low_mask);
+            let thr = _mm256_and_si256(e, thr_mask);
+            // low >= thr (both below 2^24: a signed compare is exact) is all ones: subtract.
+            let step = _mm256_cmpgt_epi32(thr, low);
+            let base = _mm256_srli_epi32::<24>(e);
+            _mm256_add_epi32(_mm256_add_epi32(base, _mm256_set1_epi32(1)), step)
+        };
+        let o = out.as_mut_ptr();
+        while x + 8 <= w {
+            let r = code(_mm256_loadu_ps(l0.as_ptr().add(x)));
+            let g = code(_mm256_loadu_ps(l1.as_ptr().add(x)));
+            let b = code(_mm256_loadu_ps(l2.as_ptr().add(x)));
+            let px = _mm256_or_si256(
+                r,
+                _mm256_or_si256(_mm256_slli_epi32::<8>(g), _mm256_slli_epi32::<16>(b)),
+            );
+            let packed = _mm256_permutevar8x32_epi32(_mm256_shuffle_epi8(px, pick), join);
+            _mm_storeu_si128(o.add(3 * x) as *mut __m128i, _mm256_castsi256_si128(packed));
+            _mm_storel_epi64(
+                o.add(3 * x + 16) as *mut __m128i,
+                _mm256_extracti128_si256::<1>(packed),
+            );
+            x += 8;
+        }
+    }
+    for (i, px) in out[3 * x..3 * w].chunks_exact_mut(3).enumerate() {
+        px[0] = enc.encode(l0[x + i]);
+        px[1] = enc.encode(l1[x + i]);
+        px[2] = enc.encode(l2[x + i]);
+    }
+}
+
+/// The encoder on one row with `isa` (any but scalar; see [`encode_rows_auto`]).
+pub(crate) fn encode_rows(isa: Isa, enc: &super::encode::Encoder, lin: &[f32], out: &mut [u8]) {
+    #[cfg(target_arch = "x86_64")]
+    if isa == Isa::Avx2 && isa.is_supported() {
+        // SAFETY: the CPU has AVX2 (checked).
+        unsafe { encode_rows_avx2(enc, lin, out) };
+        return;
+    }
+    encode_rows_auto(isa, enc, lin, out)
+}
 multiversion! {
     /// The final step into linear display RGB (no encoding; the gamut mapping keeps only the
     /// lower side: values above 1 are kept for HDR outputs). Saturated pixels are 1.
@@ -781,19 +981,21 @@ multiversion! {
 }
 
 /// The final step into 8-bit RGB with `isa` (`Scalar`: per pixel through
-/// [`super::encode::Encoder::encode`]). Returns the row's saturated (white) pixels.
+/// [`super::encode::Encoder::encode`]). `lin` is scratch of three times the row's length.
+/// Returns the row's saturated (white) pixels.
 pub(crate) fn finish_rgb8(
     isa: Isa,
     k: &FinishK,
     inp: FinishIn<'_>,
     enc: &super::encode::Encoder,
-    idx: &mut [u32],
+    lin: &mut [f32],
     out: &mut [u8],
 ) -> u64 {
+    let w = inp.mask.len();
     match isa {
         Isa::Scalar => {
             let mut saturated = 0;
-            for (x, px) in out[..3 * inp.mask.len()].chunks_exact_mut(3).enumerate() {
+            for (x, px) in out[..3 * w].chunks_exact_mut(3).enumerate() {
                 if inp.mask[x] != 0 {
                     px.fill(255);
                     saturated += 1;
@@ -806,7 +1008,12 @@ pub(crate) fn finish_rgb8(
             }
             saturated
         }
-        _ => finish_rgb8_simd(isa, k, inp, enc.table(), idx, out),
+        _ => {
+            let lin = &mut lin[..3 * w];
+            let saturated = finish_map_simd(isa, k, inp, lin);
+            encode_rows(isa, enc, lin, &mut out[..3 * w]);
+            saturated
+        }
     }
 }
 
@@ -835,5 +1042,68 @@ multiversion! {
                 *d = v;
             }
         }
+    }
+}
+
+multiversion! {
+    /// `dst[i] = src[i * step]` for the mask bytes (see [`gather_every`]).
+    pub(crate) fn gather_every_u8(src: &[u8], step: usize, dst: &mut [u8]) {
+        if step == 2 {
+            for (d, pair) in dst.iter_mut().zip(src.chunks_exact(2)) {
+                *d = pair[0];
+            }
+            if src.len() % 2 == 1 {
+                if let (Some(d), Some(&v)) = (dst.get_mut(src.len() / 2), src.last()) {
+                    *d = v;
+                }
+            }
+        } else {
+            for (d, &v) in dst.iter_mut().zip(src.iter().step_by(step.max(1))) {
+                *d = v;
+            }
+        }
+    }
+}
+
+multiversion! {
+    /// Adds the finite values of `log` (the others are `-inf`) to `stats`: minimum and
+    /// maximum, and the sum in N lane-wise f32 partial sums per row (summed into the f64
+    /// total per row; a row holds at most a few thousand values of magnitude below 40, so the
+    /// partial sums lose under 1e-4 of a decade).
+    pub(crate) fn row_stats(log: &[f32], stats: &mut super::tonemap::ToneStats) {
+        let mut mn = [f32::INFINITY; N];
+        let mut mx = [f32::NEG_INFINITY; N];
+        let mut sum = [0.0f32; N];
+        let mut count = [0u32; N];
+        let mut blocks = log.chunks_exact(N);
+        for b in &mut blocks {
+            let b = lanes(b);
+            for i in 0..N {
+                let v = b[i];
+                let ok = v > f32::NEG_INFINITY;
+                let lo = if ok { v } else { f32::INFINITY };
+                mn[i] = if lo < mn[i] { lo } else { mn[i] };
+                mx[i] = if v > mx[i] { v } else { mx[i] };
+                sum[i] += if ok { v } else { 0.0 };
+                count[i] = count[i].wrapping_add(u32::from(ok));
+            }
+        }
+        for (i, &v) in blocks.remainder().iter().enumerate() {
+            let ok = v > f32::NEG_INFINITY;
+            if ok {
+                mn[i] = mn[i].min(v);
+                mx[i] = mx[i].max(v);
+                sum[i] += v;
+                count[i] += 1;
+            }
+        }
+        let mut row = super::tonemap::ToneStats::default();
+        for i in 0..N {
+            row.log_min = row.log_min.min(mn[i]);
+            row.log_max = row.log_max.max(mx[i]);
+            row.log_sum += f64::from(sum[i]);
+            row.count += u64::from(count[i]);
+        }
+        stats.merge(&row);
     }
 }

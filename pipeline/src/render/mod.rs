@@ -7,7 +7,8 @@
 //!   Algorithm 1 and the video rule's kappa, per pixel;
 //! - [`tonemap`]: the [`tonemap::ToneMap`] trait, `none` and Reinhard; [`durand`]: Durand &
 //!   Dorsey 2002 with a bilateral grid (the default);
-//! - [`encode`]: linear RGB to 8-bit codes through a fixed-point-indexed table;
+//! - [`encode`]: linear RGB to 8-bit codes through a table indexed by the bits of the f32
+//!   value (exact rounding, no square root or search);
 //! - [`kernel`]: the vector block kernels of the two passes (AVX2 / SSE4.1 / NEON, chosen by
 //!   [`Isa`] at run time; `Isa::Scalar` runs the per-pixel references) and the gamut mapping;
 //! - [`fastmath`]: the f32 log/exp/rsqrt approximations the passes use.
@@ -51,6 +52,7 @@ pub mod tonemap;
 
 use std::str::FromStr;
 
+use crate::color::PhotopicWeights;
 use crate::error::PipelineError;
 use crate::isa::Isa;
 use crate::model::adaptation::Thresholds;
@@ -271,6 +273,16 @@ pub struct RenderReport {
     pub white_gains: [f64; 3],
 }
 
+/// Where [`Renderer::render_with`] takes the photopic luminance `Y` from.
+#[derive(Debug, Clone, Copy)]
+pub enum Luminance<'a> {
+    /// A plane of the frame's size (the HDR merge's `Y`).
+    Plane(&'a Plane<f32>),
+    /// `Y = l L + m M` computed per pixel in the kernels (model.md section 0; pass the merge's
+    /// weights so that the numbers are the ones its plane would hold).
+    FromLm(PhotopicWeights),
+}
+
 /// Where [`Renderer::render`] writes: 8-bit RGB (the display) or linear display RGB before
 /// clamping and encoding (tests, HDR outputs). Both interleaved, `3 * width * height` long.
 pub enum Output<'a> {
@@ -295,7 +307,8 @@ struct BandBuf {
     log: Vec<f32>,
     post: Vec<f32>,
     gains: Vec<f32>,
-    idx: Vec<u32>,
+    /// The final step's planar linear RGB row (three rows of `width`).
+    lin: Vec<f32>,
     tone: Vec<f32>,
     samp: [Vec<f32>; 5],
     samp_mask: Vec<u8>,
@@ -309,7 +322,7 @@ impl BandBuf {
             log: vec![0.0; width],
             post: vec![0.0; width],
             gains: vec![0.0; width],
-            idx: vec![0; 3 * width],
+            lin: vec![0.0; 3 * width],
             tone: vec![0.0; tone_scratch],
             samp: std::array::from_fn(|_| vec![0.0; sample_width]),
             samp_mask: vec![0; sample_width],
@@ -560,10 +573,48 @@ impl Renderer {
         dt_s: Option<f64>,
         out: Output<'_>,
     ) -> Result<RenderReport, PipelineError> {
+        self.render_with(lmsr, Luminance::Plane(y), mask, view, dt_s, out)
+    }
+
+    /// [`Renderer::render`] with the photopic luminance given as a plane or computed from L
+    /// and M in the pixel kernels ([`Luminance::FromLm`]: no Y plane needed, one plane less
+    /// read per pass). Allocates nothing.
+    pub fn render_with(
+        &mut self,
+        lmsr: &Rgbp<f32>,
+        y: Luminance<'_>,
+        mask: &Plane<u8>,
+        view: &View,
+        dt_s: Option<f64>,
+        out: Output<'_>,
+    ) -> Result<RenderReport, PipelineError> {
         let (w, h) = (self.width, self.height);
+        let (y_plane, yw): (&[f32], Option<[f32; 2]>) = match y {
+            Luminance::Plane(p) => {
+                if (p.width(), p.height()) != (w, h) {
+                    return Err(PipelineError::geometry(
+                        "y",
+                        format!(
+                            "{}x{}, but the renderer was made for {w}x{h}",
+                            p.width(),
+                            p.height()
+                        ),
+                    ));
+                }
+                (p.data(), None)
+            }
+            Luminance::FromLm(pw) => {
+                if !(pw.l.is_finite() && pw.m.is_finite()) {
+                    return Err(PipelineError::value(
+                        "photopic weights",
+                        format!("({}, {}); expected finite numbers", pw.l, pw.m),
+                    ));
+                }
+                (&[], Some([pw.l, pw.m]))
+            }
+        };
         for (name, pw, ph) in [
             ("lmsr", lmsr.width(), lmsr.height()),
-            ("y", y.width(), y.height()),
             ("mask", mask.width(), mask.height()),
         ] {
             if (pw, ph) != (w, h) {
@@ -597,7 +648,7 @@ impl Renderer {
             lmsr.planes[1].data(),
             lmsr.planes[2].data(),
             lmsr.planes[3].data(),
-            y.data(),
+            y_plane,
         ];
         let mask_data = mask.data();
 
@@ -625,16 +676,11 @@ impl Renderer {
                 debug_assert!(job.rows.contains(&yy));
                 let r = yy * w..(yy + 1) * w;
                 let buf = &mut *job.buf;
-                for (dst, src) in buf.samp.iter_mut().zip(planes) {
+                let n_planes = if yw.is_some() { 4 } else { 5 };
+                for (dst, src) in buf.samp.iter_mut().zip(planes).take(n_planes) {
                     kernel::gather_every(isa, &src[r.clone()], step, dst);
                 }
-                for (d, &v) in buf
-                    .samp_mask
-                    .iter_mut()
-                    .zip(mask_data[r.clone()].iter().step_by(step))
-                {
-                    *d = v;
-                }
+                kernel::gather_every_u8(isa, &mask_data[r.clone()], step, &mut buf.samp_mask);
                 let out = &mut job.samples[k * sw..(k + 1) * sw];
                 let [a, b, c, d, e] = &buf.samp;
                 kernel::log_row(
@@ -642,16 +688,13 @@ impl Renderer {
                     &kernel,
                     &frame,
                     kernel::RowIn {
-                        lmsry: [a, b, c, d, e],
+                        lmsry: [a, b, c, d, if yw.is_some() { &[] } else { e }],
                         mask: &buf.samp_mask,
+                        yw,
                     },
                     out,
                 );
-                for &v in out.iter() {
-                    if v > f32::NEG_INFINITY {
-                        job.stats.add(v);
-                    }
-                }
+                kernel::row_stats(isa, out, &mut job.stats);
             }
         });
         let mut stats = ToneStats::default();
@@ -718,8 +761,9 @@ impl Renderer {
                 let buf = &mut *job.buf;
                 let mrow = &mask_data[r.clone()];
                 let inp = kernel::RowIn {
-                    lmsry: planes.map(|p| &p[r.clone()]),
+                    lmsry: planes.map(|p| if p.is_empty() { p } else { &p[r.clone()] }),
                     mask: mrow,
+                    yw,
                 };
                 let [r0, r1, r2] = &mut buf.rgb;
                 let acc = kernel::full_row(
@@ -746,7 +790,7 @@ impl Renderer {
                 let o = (yy - y0) * 3 * w..(yy - y0 + 1) * 3 * w;
                 job.saturated += match &mut job.out {
                     OutBand::Rgb8(out) => {
-                        kernel::finish_rgb8(isa, &fin, fin_in, encoder, &mut buf.idx, &mut out[o])
+                        kernel::finish_rgb8(isa, &fin, fin_in, encoder, &mut buf.lin, &mut out[o])
                     }
                     OutBand::Linear(out) => kernel::finish_linear(isa, &fin, fin_in, &mut out[o]),
                 };

@@ -453,7 +453,11 @@ fn speed_on_a_1320x736_frame_one_thread() {
         let mut r =
             Renderer::new(w, h, DisplayParams::default(), RenderSettings::default()).unwrap();
         r.set_isa(isa).unwrap();
-        let reps = if isa == Isa::Scalar { 5 } else { 60 };
+        // MESOPIC_FRAMES=n measures n frames (e.g. a few under callgrind).
+        let reps = std::env::var("MESOPIC_FRAMES")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(if isa == Isa::Scalar { 5 } else { 60 });
         let mut times = Vec::new();
         for _ in 0..reps + 1 {
             let t = thread_cpu_ns(wall);
@@ -480,9 +484,61 @@ fn speed_on_a_1320x736_frame_one_thread() {
 
 #[test]
 #[ignore = "timing; run with --ignored --nocapture (criterion: cargo bench --bench model)"]
+fn speed_on_a_1320x736_frame_fixed_pupil() {
+    // Equal pupils (a fixed diameter): the current rendering reuses the goal's Purkinje gain
+    // control. Least and median wall time against the pupil model, interleaved.
+    let (w, h) = (1320, 736);
+    let (lmsr, y, mask) = evening(w, h);
+    let view = adapting_view();
+    let mut out = vec![0u8; 3 * w * h];
+    let mut rs = [Pupil::default(), Pupil::FixedDiameterMm(5.0)].map(|pupil| {
+        Renderer::new(
+            w,
+            h,
+            DisplayParams::default(),
+            RenderSettings {
+                pupil,
+                ..RenderSettings::default()
+            },
+        )
+        .unwrap()
+    });
+    let mut times = [Vec::new(), Vec::new()];
+    for _ in 0..41 {
+        for (k, r) in rs.iter_mut().enumerate() {
+            let t0 = std::time::Instant::now();
+            r.render(
+                &lmsr,
+                &y,
+                &mask,
+                &view,
+                Some(1.0 / 30.0),
+                Output::Rgb8(&mut out),
+            )
+            .unwrap();
+            times[k].push(t0.elapsed().as_secs_f64() * 1e3);
+        }
+    }
+    for (k, name) in ["pupil model", "fixed pupil"].into_iter().enumerate() {
+        let t = &mut times[k];
+        t.remove(0);
+        t.sort_by(f64::total_cmp);
+        println!(
+            "render (durand, kappa) {} 1 thread ({name}): least {:.2} ms, median {:.2} ms (wall, 40 frames)",
+            Isa::detect(),
+            t[0],
+            t[20]
+        );
+    }
+}
+
+#[test]
+#[ignore = "timing; run with --ignored --nocapture (criterion: cargo bench --bench model)"]
 fn speed_on_a_1320x736_frame_all_threads() {
     // The least wall time of many frames: interference from other processes only adds time,
-    // so the minimum is the figure a quiet machine gives.
+    // so the minimum is the figure a quiet machine gives. Each thread count runs with the Y
+    // plane and with Y computed from L and M (`Luminance::FromLm`), interleaved frame by frame
+    // so that both see the same machine load.
     let (w, h) = (1320, 736);
     let (lmsr, y, mask) = evening(w, h);
     let view = adapting_view();
@@ -490,6 +546,7 @@ fn speed_on_a_1320x736_frame_all_threads() {
     let threads = std::thread::available_parallelism()
         .map(|n| n.get())
         .unwrap_or(1);
+    let weights = crate::color::PhotopicWeights::default();
     for t in [1, threads] {
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(t)
@@ -500,13 +557,17 @@ fn speed_on_a_1320x736_frame_all_threads() {
             ..RenderSettings::default()
         };
         let mut r = Renderer::new(w, h, DisplayParams::default(), settings).unwrap();
-        let mut times: Vec<f64> = (0..61)
-            .map(|_| {
+        let mut times = [Vec::new(), Vec::new()];
+        for _ in 0..61 {
+            for (k, lum) in [Luminance::Plane(&y), Luminance::FromLm(weights)]
+                .into_iter()
+                .enumerate()
+            {
                 let t0 = std::time::Instant::now();
                 pool.install(|| {
-                    r.render(
+                    r.render_with(
                         &lmsr,
-                        &y,
+                        lum,
                         &mask,
                         &view,
                         Some(1.0 / 30.0),
@@ -514,17 +575,20 @@ fn speed_on_a_1320x736_frame_all_threads() {
                     )
                 })
                 .unwrap();
-                t0.elapsed().as_secs_f64() * 1e3
-            })
-            .collect();
-        times.remove(0);
-        times.sort_by(f64::total_cmp);
-        println!(
-            "render (durand, kappa) {} threads {t}: least {:.2} ms, median {:.2} ms (wall, 60 frames)",
-            Isa::detect(),
-            times[0],
-            times[30]
-        );
+                times[k].push(t0.elapsed().as_secs_f64() * 1e3);
+            }
+        }
+        for (k, name) in ["Y plane", "Y from L, M"].into_iter().enumerate() {
+            let times = &mut times[k];
+            times.remove(0);
+            times.sort_by(f64::total_cmp);
+            println!(
+                "render (durand, kappa) {} threads {t} ({name}): least {:.2} ms, median {:.2} ms (wall, 60 frames)",
+                Isa::detect(),
+                times[0],
+                times[30]
+            );
+        }
     }
 }
 
@@ -657,6 +721,7 @@ fn vector_kernels_match_the_per_pixel_reference_on_random_inputs() {
     // 2e-4 on log10. The approximations (rsqrt, one-division s-) differ from the reference's
     // by about 1e-5; near a threshold the taper's slope magnifies that, hence 2e-4.
     let mut rng = Lcg(17);
+    let mut worst = 0.0f64;
     let w = 16 * 9 + 7; // a padded tail block too
     let mut lms_r_y: [Vec<f32>; 5] = std::array::from_fn(|_| vec![0.0; w]);
     let mut mask = vec![0u8; w];
@@ -704,6 +769,12 @@ fn vector_kernels_match_the_per_pixel_reference_on_random_inputs() {
         let settings = RenderSettings {
             mode,
             purkinje,
+            // A fixed pupil in some adapting cases: the renderings share the gain control.
+            pupil: if case % 6 == 1 {
+                Pupil::FixedDiameterMm(5.0)
+            } else {
+                Pupil::default()
+            },
             ..RenderSettings::default()
         };
         let r = Renderer::new(w, 1, DisplayParams::default(), settings).unwrap();
@@ -718,6 +789,8 @@ fn vector_kernels_match_the_per_pixel_reference_on_random_inputs() {
                 &lms_r_y[4],
             ],
             mask: &mask,
+            // Every fifth case computes Y from L and M in the kernels instead.
+            yw: (case % 5 == 2).then_some([0.689903, 0.348322]),
         };
         let run = |isa: Isa| {
             let mut b: [Vec<f32>; 6] = std::array::from_fn(|_| vec![0.0; w]);
@@ -751,6 +824,11 @@ fn vector_kernels_match_the_per_pixel_reference_on_random_inputs() {
                     } else {
                         2e-4 * e.abs() + scale
                     };
+                    // The worst error in units of the tolerance's relative part (for the
+                    // perf log: how close the approximations come to it).
+                    if e.abs() > 1e3 * scale && g.is_finite() {
+                        worst = worst.max(f64::from((g - e).abs() / e.abs()));
+                    }
                     assert!(
                         (g - e).abs() <= tol || (g.is_nan() && e.is_nan()),
                         "case {case} {isa} {mode:?} px {i} {name}: {g} vs {e} (inputs {:?})",
@@ -783,6 +861,7 @@ fn vector_kernels_match_the_per_pixel_reference_on_random_inputs() {
             );
         }
     }
+    println!("vector kernels vs reference: worst relative error {worst:.2e} (hdr, lum, post)");
     assert!(checked > 0 || Isa::detect() == Isa::Scalar);
 }
 
@@ -792,11 +871,46 @@ fn vector_finish_and_slice_match_their_references() {
     let w = 203;
     let mut rng = Lcg(3);
     let enc = Encoder::new(Transfer::Srgb);
-    for v in (0..=100_000)
-        .map(|i| i as f32 / 100_000.0)
-        .chain([f32::NAN, -1.0, 2.0, f32::INFINITY])
+    // The encoder alone, on values that probe its clamps and every table threshold: each
+    // ISA's codes equal `Encoder::encode` (which `encode.rs` tests against exact rounding).
+    let mut vals: Vec<f32> = vec![
+        f32::NAN,
+        -f32::NAN,
+        f32::INFINITY,
+        f32::NEG_INFINITY,
+        -0.0,
+        0.0,
+        1e-45,
+        1e-39,
+        -1.0,
+        1.0,
+        1.0000001,
+        0.99999994,
+        3.0,
+    ];
+    vals.extend((0..=20_000).map(|i| i as f32 / 20_000.0));
+    vals.extend((0..4_000).map(|i| 10f32.powf(-8.0 + 8.0 * i as f32 / 4_000.0)));
     {
-        assert_eq!(kernel::encode_index(v) as usize, Encoder::index(v), "{v}");
+        let (table, shift, first) = enc.parts();
+        for (i, &e) in table.iter().enumerate().skip(1) {
+            let thr = e & 0x00ff_ffff;
+            if thr < 1 << shift {
+                let b = ((first + i as u32 - 1) << shift) + thr;
+                vals.extend([b - 1, b, b + 1].map(f32::from_bits));
+            }
+        }
+    }
+    let n = vals.len() / 3;
+    let lin: Vec<f32> = vals[..3 * n].to_vec();
+    for isa in Isa::all_supported().filter(|&i| i != Isa::Scalar) {
+        let mut got = vec![0u8; 3 * n];
+        kernel::encode_rows(isa, &enc, &lin, &mut got);
+        for x in 0..n {
+            for ch in 0..3 {
+                let v = lin[ch * n + x];
+                assert_eq!(got[3 * x + ch], enc.encode(v), "{isa} {v:e}");
+            }
+        }
     }
     let rgb: [Vec<f32>; 3] =
         std::array::from_fn(|_| (0..w).map(|_| rng.unit() * 1.4 - 0.2).collect());
@@ -815,14 +929,14 @@ fn vector_finish_and_slice_match_their_references() {
         rgb: [&rgb[0], &rgb[1], &rgb[2]],
         mask: &mask,
     };
-    let mut idx = vec![0u32; 3 * w];
+    let mut lin = vec![0.0f32; 3 * w];
     let mut want = vec![0u8; 3 * w];
-    let sat = kernel::finish_rgb8(Isa::Scalar, &k, inp, &enc, &mut idx, &mut want);
+    let sat = kernel::finish_rgb8(Isa::Scalar, &k, inp, &enc, &mut lin, &mut want);
     assert_eq!(sat, 12);
     for isa in Isa::all_supported() {
         let mut got = vec![0u8; 3 * w];
         assert_eq!(
-            kernel::finish_rgb8(isa, &k, inp, &enc, &mut idx, &mut got),
+            kernel::finish_rgb8(isa, &k, inp, &enc, &mut lin, &mut got),
             12
         );
         assert_eq!(got, want, "{isa}");
@@ -847,9 +961,64 @@ fn vector_finish_and_slice_match_their_references() {
             Some(wa) => {
                 // The whole frame: at most one code apart from the scalar references, rarely.
                 let diff = o.iter().zip(wa).filter(|(a, b)| a != b).count();
+                println!(
+                    "{isa} frame vs scalar references: {diff} of {} codes differ ({:.3}%)",
+                    o.len(),
+                    100.0 * diff as f64 / o.len() as f64
+                );
                 assert!(o.iter().zip(wa).all(|(a, b)| a.abs_diff(*b) <= 1), "{isa}");
                 assert!(diff * 100 < o.len(), "{isa}: {diff} of {} differ", o.len());
             }
         }
     }
+}
+
+#[test]
+fn luminance_from_lm_renders_what_the_y_plane_does() {
+    // The evening scene's Y plane is `0.689903 L + 0.348322 M` in f32, the same expression the
+    // kernels evaluate: the frames must be identical, for every ISA, adapted and adapting.
+    let (w, h) = (203, 61);
+    let (lmsr, y, mask) = evening(w, h);
+    let weights = crate::color::PhotopicWeights::default();
+    for isa in Isa::all_supported() {
+        for view in [adapting_view(), View::adapted(adapting_view().goal)] {
+            let mut r =
+                Renderer::new(w, h, DisplayParams::default(), RenderSettings::default()).unwrap();
+            r.set_isa(isa).unwrap();
+            let mut a = vec![0u8; 3 * w * h];
+            let mut b = vec![0u8; 3 * w * h];
+            let ra = r
+                .render(&lmsr, &y, &mask, &view, None, Output::Rgb8(&mut a))
+                .unwrap();
+            let rb = r
+                .render_with(
+                    &lmsr,
+                    Luminance::FromLm(weights),
+                    &mask,
+                    &view,
+                    None,
+                    Output::Rgb8(&mut b),
+                )
+                .unwrap();
+            assert_eq!(ra, rb, "{isa}");
+            assert!(a == b, "{isa}: frames differ");
+        }
+    }
+    // Non-finite weights are an error, not a frame of NaN.
+    let mut r = Renderer::new(w, h, DisplayParams::default(), RenderSettings::default()).unwrap();
+    let mut out = vec![0u8; 3 * w * h];
+    let bad = crate::color::PhotopicWeights {
+        l: f32::NAN,
+        m: 0.3,
+    };
+    assert!(r
+        .render_with(
+            &lmsr,
+            Luminance::FromLm(bad),
+            &mask,
+            &adapting_view(),
+            None,
+            Output::Rgb8(&mut out)
+        )
+        .is_err());
 }
