@@ -221,6 +221,20 @@ pub(crate) fn transform_rows(c: &Coeffs, inp: [&[f32]; 4], out: [&mut [f32]; 4],
     }
 }
 
+/// [`transform_rows`] for L, M, S, R only (no Y row), `n` values per slice.
+#[inline(always)]
+pub(crate) fn transform_rows_lmsr(c: &Coeffs, inp: [&[f32]; 4], out: [&mut [f32]; 4], n: usize) {
+    let [r, g, b, p] = inp.map(|s| &s[..n]);
+    let c = &c.0;
+    for (e, o) in out.into_iter().enumerate() {
+        let o = &mut o[..n];
+        let k = c[e];
+        for x in 0..n {
+            o[x] = k[0] * r[x] + k[1] * g[x] + k[2] * b[x] + k[3] * p[x];
+        }
+    }
+}
+
 fn check_size(name: &'static str, p: &Rgbp<f32>, w: usize, h: usize) -> Result<(), PipelineError> {
     for q in &p.planes {
         if q.width() != w || q.height() != h {

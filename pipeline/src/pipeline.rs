@@ -2,8 +2,8 @@
 //! flow of one frame").
 //!
 //! [`Pipeline::process`] = [`Pipeline::push_exposure`] (demosaic the incoming exposure, push
-//! it into the exposure window) + [`Pipeline::render`] (HDR merge fused with RGBP -> LMSR and
-//! Y, goal histograms, adaptation step from the frame timestamps, both renderings, tone
+//! it into the exposure window) + [`Pipeline::render`] (HDR merge fused with RGBP -> LMSR,
+//! goal histograms, adaptation step from the frame timestamps, both renderings, tone
 //! mapping, kappa, RGB8). A still with several exposures pushes each and renders once.
 //!
 //! Every buffer is made in [`Pipeline::new`] from the geometry, the CFA tile and plain
@@ -32,7 +32,7 @@ use crate::model::adaptation::{
 use crate::model::goal_stats::GoalCounter;
 use crate::planes::{Plane, Rgbp};
 use crate::radiance::{ExposureWindow, HdrMerger, Response};
-use crate::render::{DisplayParams, Output, RenderSettings, Renderer, View};
+use crate::render::{DisplayParams, Luminance, Output, RenderSettings, Renderer, View};
 
 /// The sensor as the pipeline needs it (from the calibration's `[sensor]`).
 #[derive(Debug, Clone, PartialEq)]
@@ -139,7 +139,6 @@ pub struct Pipeline {
     window: ExposureWindow,
     merger: HdrMerger,
     lmsr: Rgbp<f32>,
-    y: Plane<f32>,
     mask: Plane<u8>,
     cones: GoalHistogram,
     rods: GoalHistogram,
@@ -228,7 +227,6 @@ impl Pipeline {
                 None => HdrMerger::new(threads)?,
             },
             lmsr: Rgbp::new(width, height),
-            y: Plane::new(width, height),
             mask: Plane::new(width, height),
             cones,
             rods,
@@ -258,9 +256,16 @@ impl Pipeline {
     pub fn lmsr(&self) -> &Rgbp<f32> {
         &self.lmsr
     }
-    /// The last merged photopic luminance Y, cd/m^2.
-    pub fn luminance(&self) -> &Plane<f32> {
-        &self.y
+    /// The last merged photopic luminance `Y = l L + m M`, cd/m^2, computed from the LMSR
+    /// planes (the per-frame path has no Y plane: the goal counter and the renderer compute Y
+    /// where they read it). Allocates the plane it returns: for dumps and tests, not per frame.
+    pub fn luminance(&self) -> Plane<f32> {
+        let k = self.sensor.color.photopic;
+        let (w, h) = (self.width, self.height);
+        let (l, m) = (self.lmsr.planes[0].data(), self.lmsr.planes[1].data());
+        let data = l.iter().zip(m).map(|(&l, &m)| k.l * l + k.m * m).collect();
+        // Cannot fail: w * h values.
+        Plane::from_vec(w, h, data).unwrap_or_else(|| Plane::new(w, h))
     }
     /// The last saturation mask (bit c: channel c saturated in every exposure).
     pub fn mask(&self) -> &Plane<u8> {
@@ -398,20 +403,21 @@ impl Pipeline {
     ) -> Result<FrameReport, PipelineError> {
         let timed = self.settings.measure_stages;
         let t = timed.then(Instant::now);
-        let merge = self.merger.merge_lmsr(
+        // No Y plane: the goal counter and the renderer compute Y = l L + m M where they read
+        // L and M, which saves writing and reading a frame-sized f32 plane (docs/perf.md).
+        let merge = self.merger.merge_lmsr_without_y(
             &self.window,
             &self.sensor.response,
             &self.sensor.color,
             &mut self.lmsr,
-            &mut self.y,
             &mut self.mask,
         )?;
         let merge_us = us(t);
 
         let t = timed.then(Instant::now);
-        self.counter.count(
-            &self.y,
-            &self.lmsr.planes[3],
+        self.counter.count_lm(
+            &self.lmsr,
+            self.sensor.color.photopic,
             &self.mask,
             &mut self.cones,
             &mut self.rods,
@@ -446,9 +452,9 @@ impl Pipeline {
 
         let t = timed.then(Instant::now);
         let view = View { now, goal };
-        let rep = self.renderer.render(
+        let rep = self.renderer.render_with(
             &self.lmsr,
-            &self.y,
+            Luminance::FromLm(self.sensor.color.photopic),
             &self.mask,
             &view,
             dt,

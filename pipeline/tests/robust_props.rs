@@ -133,7 +133,8 @@ fn check_frame(p: &Pipeline, r: &FrameReport) -> Result<(), TestCaseError> {
         prop_assert!(bad.is_none(), "LMSR channel {c}: {bad:?}");
     }
     // Y = L + M inherits the sign of the unclamped LMSR (color.rs): finite is the guarantee.
-    let bad = p.luminance().data().iter().find(|v| !v.is_finite());
+    let y = p.luminance();
+    let bad = y.data().iter().find(|v| !v.is_finite());
     prop_assert!(bad.is_none(), "luminance {bad:?}");
     let (c0, c1) = params.clamps(Class::Cones);
     let (r0, r1) = params.clamps(Class::Rods);

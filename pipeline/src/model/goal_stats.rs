@@ -19,10 +19,11 @@
 //! Everything is sized in [`GoalCounter::new`]: counting a frame allocates nothing. The scalar
 //! reference is [`GoalHistogram::add`] on the same samples; the tests require identical bins.
 
+use crate::color::PhotopicWeights;
 use crate::error::PipelineError;
 use crate::isa::Isa;
 use crate::model::adaptation::{Binner, GoalHistogram};
-use crate::planes::Plane;
+use crate::planes::{Plane, Rgbp};
 use crate::radiance::bands::{self, MAX_BANDS};
 
 /// Every this many pixels and rows are counted. Why 2: a quarter of the pixels is still a
@@ -50,11 +51,26 @@ pub struct GoalCounter {
     counts: Vec<u32>,
     cone_len: usize,
     rod_len: usize,
+    /// Per band, one row of Y computed from L and M ([`GoalCounter::count_lm`]).
+    y_rows: Vec<f32>,
+}
+
+/// Where the cones' values of a band come from.
+enum YBand<'a> {
+    /// A luminance plane's rows.
+    Plane(&'a [f32]),
+    /// `Y = l L + m M` from the L and M planes' rows, one row at a time into `row`.
+    Lm {
+        l: &'a [f32],
+        m: &'a [f32],
+        weights: PhotopicWeights,
+        row: &'a mut [f32],
+    },
 }
 
 /// One band's work: its rows of the three planes and its counts.
 struct Job<'a> {
-    y: &'a [f32],
+    y: YBand<'a>,
     r: &'a [f32],
     mask: &'a [u8],
     cones: &'a mut [u32],
@@ -94,6 +110,7 @@ impl GoalCounter {
             counts: vec![0; n_bands * 2 * (cone_len + rod_len)],
             cone_len,
             rod_len,
+            y_rows: vec![0.0; n_bands * width],
         })
     }
 
@@ -125,9 +142,49 @@ impl GoalCounter {
         cones: &mut GoalHistogram,
         rods: &mut GoalHistogram,
     ) -> Result<(), PipelineError> {
+        self.count_inner(Some(y), None, r, mask, cones, rods)
+    }
+
+    /// [`GoalCounter::count`] with the cones' values `Y = l L + m M` computed from `lmsr`'s L
+    /// and M planes (model.md section 0), so the merge need not write a Y plane; the rods'
+    /// from its R plane.
+    pub fn count_lm(
+        &mut self,
+        lmsr: &Rgbp<f32>,
+        weights: PhotopicWeights,
+        mask: &Plane<u8>,
+        cones: &mut GoalHistogram,
+        rods: &mut GoalHistogram,
+    ) -> Result<(), PipelineError> {
+        let [l, m, _, r] = &lmsr.planes;
+        if (l.width(), l.height()) != (m.width(), m.height()) {
+            return Err(PipelineError::geometry(
+                "lmsr",
+                "its L and M planes differ in size",
+            ));
+        }
+        self.count_inner(None, Some((l, m, weights)), r, mask, cones, rods)
+    }
+
+    fn count_inner(
+        &mut self,
+        y: Option<&Plane<f32>>,
+        lm: Option<(&Plane<f32>, &Plane<f32>, PhotopicWeights)>,
+        r: &Plane<f32>,
+        mask: &Plane<u8>,
+        cones: &mut GoalHistogram,
+        rods: &mut GoalHistogram,
+    ) -> Result<(), PipelineError> {
         let (w, h) = (self.width, self.height);
+        let yp = match (y, &lm) {
+            (Some(y), _) => y,
+            (None, Some((l, _, _))) => l,
+            (None, None) => {
+                return Err(PipelineError::value("luminance", "neither Y nor L and M"));
+            }
+        };
         for (name, pw, ph) in [
-            ("luminance", y.width(), y.height()),
+            ("luminance", yp.width(), yp.height()),
             ("scotopic luminance", r.width(), r.height()),
             ("saturation mask", mask.width(), mask.height()),
         ] {
@@ -148,15 +205,25 @@ impl GoalCounter {
         self.counts.iter_mut().for_each(|c| *c = 0);
         let band_px = self.rows_per_band * w;
         let mut jobs: heapless::Vec<Job, MAX_BANDS> = heapless::Vec::new();
-        for ((((yb, rb), mb), counts), _) in y
-            .data()
-            .chunks(band_px)
+        for (((((k, rb), mb), counts), row), _) in (0..)
             .zip(r.data().chunks(band_px))
             .zip(mask.data().chunks(band_px))
             .zip(self.counts.chunks_mut(2 * (self.cone_len + self.rod_len)))
+            .zip(self.y_rows.chunks_mut(w))
             .zip(0..MAX_BANDS)
         {
             let (cones, rods) = counts.split_at_mut(2 * self.cone_len);
+            let band = k * band_px..(k * band_px + band_px).min(w * h);
+            let yb = match (y, &lm) {
+                (Some(y), _) => YBand::Plane(&y.data()[band]),
+                (None, Some((l, m, weights))) => YBand::Lm {
+                    l: &l.data()[band.clone()],
+                    m: &m.data()[band],
+                    weights: *weights,
+                    row,
+                },
+                (None, None) => unreachable!("checked above"),
+            };
             // Cannot fail: `new` made at most `MAX_BANDS` bands (rows_per_band's cap).
             let _ = jobs.push(Job {
                 y: yb,
@@ -192,12 +259,22 @@ fn count_band(isa: Isa, width: usize, job: &mut Job, bc: Binner, br: Binner) {
     let mut ir = [0u32; RUN];
     let row_step = SAMPLE_STEP * width;
     let mut start = 0;
-    while start < job.y.len() {
-        let (y, r, m) = (
-            &job.y[start..start + width],
+    while start < job.r.len() {
+        let (r, m) = (
             &job.r[start..start + width],
             &job.mask[start..start + width],
         );
+        let y: &[f32] = match &mut job.y {
+            YBand::Plane(y) => &y[start..start + width],
+            YBand::Lm { l, m, weights, row } => {
+                // The whole row (a plain loop the compiler vectorises), every other value used.
+                let (l, m) = (&l[start..start + width], &m[start..start + width]);
+                for ((y, &lv), &mv) in row.iter_mut().zip(l).zip(m) {
+                    *y = weights.l * lv + weights.m * mv;
+                }
+                row
+            }
+        };
         // Runs of RUN samples, i.e. RUN * SAMPLE_STEP pixels; the last run may be short.
         for x0 in (0..width).step_by(RUN * SAMPLE_STEP) {
             let x1 = (x0 + RUN * SAMPLE_STEP).min(width);
@@ -449,6 +526,37 @@ mod tests {
                     same(&c, &rc);
                 }
             }
+        }
+    }
+
+    #[test]
+    fn y_from_l_and_m_counts_what_a_y_plane_does() {
+        let (w, h) = (300usize, 37usize);
+        let (l, m, mask) = frame(w, h, 11);
+        let (r, _, _) = frame(w, h, 12);
+        let weights = PhotopicWeights::default();
+        let mut y = Plane::new(w, h);
+        for i in 0..w * h {
+            y.data_mut()[i] = weights.l * l.data()[i] + weights.m * m.data()[i];
+        }
+        let mut lmsr = Rgbp::new(w, h);
+        lmsr.planes[0] = l;
+        lmsr.planes[1] = m;
+        lmsr.planes[3] = r.clone();
+        for threads in [1usize, 2] {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            let (mut c, mut rd) = histograms();
+            let (mut c2, mut rd2) = histograms();
+            let mut k = GoalCounter::new(w, h, threads, &c, &rd).unwrap();
+            pool.install(|| k.count(&y, &r, &mask, &mut c, &mut rd))
+                .unwrap();
+            pool.install(|| k.count_lm(&lmsr, weights, &mask, &mut c2, &mut rd2))
+                .unwrap();
+            same(&c, &c2);
+            same(&rd, &rd2);
         }
     }
 

@@ -35,7 +35,7 @@
 //! so the RGBP radiance never goes to memory.
 
 use crate::cfa::Channel;
-use crate::color::{self, transform_rows, Coeffs, ColorTransform};
+use crate::color::{self, transform_rows, transform_rows_lmsr, Coeffs, ColorTransform};
 use crate::error::PipelineError;
 use crate::isa::Isa;
 use crate::planes::{Plane, Rgbp};
@@ -192,6 +192,31 @@ impl HdrMerger {
         let [l, m, s, r] = &mut lmsr.planes;
         let out = [l.data_mut(), m.data_mut(), s.data_mut(), r.data_mut()];
         self.run(out, Some(y.data_mut()), mask, &inputs)
+    }
+
+    /// [`HdrMerger::merge_lmsr`] without the Y plane: for consumers that compute
+    /// `Y = l L + m M` themselves (the pipeline's goal counter and renderer), which saves
+    /// writing and reading a frame-sized f32 plane.
+    pub fn merge_lmsr_without_y(
+        &self,
+        window: &ExposureWindow,
+        response: &Response,
+        transform: &ColorTransform,
+        lmsr: &mut Rgbp<f32>,
+        mask: &mut Plane<u8>,
+    ) -> Result<MergeReport, PipelineError> {
+        ColorTransform {
+            threads: 1,
+            ..*transform
+        }
+        .validate()?;
+        for p in &lmsr.planes {
+            check_plane("lmsr", p.width(), p.height(), window)?;
+        }
+        let inputs = prepare(window, response, Some(transform.coeffs()))?;
+        let [l, m, s, r] = &mut lmsr.planes;
+        let out = [l.data_mut(), m.data_mut(), s.data_mut(), r.data_mut()];
+        self.run(out, None, mask, &inputs)
     }
 
     fn run(
@@ -359,7 +384,8 @@ fn run_job(job: &mut Job<'_>, inp: &Inputs<'_>) {
             let out = job.out.each_mut().map(|p| &mut p[o..o + len]);
             match (&inp.coeffs, job.lum.as_deref_mut()) {
                 (Some(k), Some(lum)) => transform_rows(k, m, out, &mut lum[o..o + len]),
-                _ => {
+                (Some(k), None) => transform_rows_lmsr(k, m, out, len),
+                (None, _) => {
                     for (dst, src) in out.into_iter().zip(m) {
                         dst.copy_from_slice(src);
                     }

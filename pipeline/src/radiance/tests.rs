@@ -516,6 +516,16 @@ fn fused_merge_lmsr_equals_merge_then_matrix_and_parallel_equals_serial() {
         // The fused pass runs the matrix in the order of `ColorTransform::apply`: same bits.
         assert_eq!(lmsr2, lmsr, "threads {threads}");
         assert_eq!(y2, y, "threads {threads}");
+        // Without the Y plane: the same L, M, S, R and mask, bit for bit.
+        let mut lmsr3 = Rgbp::new(w, h);
+        let mut mask4 = Plane::new(w, h);
+        pool(2).install(|| {
+            merger
+                .merge_lmsr_without_y(&win, &resp, &t, &mut lmsr3, &mut mask4)
+                .unwrap();
+        });
+        assert_eq!(lmsr3, lmsr, "without y, threads {threads}");
+        assert_eq!(mask4, mask);
     }
 }
 
