@@ -10,10 +10,11 @@
 # frame: the one-off costs (filming the scene, building the pipeline, the warm-up, the
 # window filling) cancel. Stages, from the inclusive counts of:
 #   demosaic    Pipeline::push_exposure (Demosaicer::process + the window's swap)
-#   merge_lmsr  HdrMerger::merge_lmsr
-#   render      Renderer::render (both renderings, tone mapping, kappa, RGB8)
-#   stats+adapt Pipeline::render_inner minus merge_lmsr and render (goal histograms, the
-#               adaptation step; the histogram loop is inlined there)
+#   merge_lmsr  HdrMerger::merge_lmsr (or merge_lmsr_without_y, the pipeline's since the Y
+#               plane went)
+#   render      Renderer::render or render_with (both renderings, tone mapping, kappa, RGB8)
+#   stats+adapt Pipeline::render_inner minus merge_lmsr and render (the goal counter, the
+#               adaptation step)
 #   total       push_exposure + render_inner
 #
 # Usage: tools/bench/callgrind.sh [WxH] [ISA] [EXPOSURES]   (default 320x184 auto 3)
@@ -82,8 +83,8 @@ per_px() { # Ir difference -> instructions per pixel per frame
 delta() { awk -v b="$(incl "$B" "$1")" -v a="$(incl "$A" "$1")" 'BEGIN { printf "%.0f", b - a }'; }
 
 demosaic=$(delta "Pipeline::push_exposure")
-merge=$(delta "HdrMerger::merge_lmsr")
-render=$(delta "Renderer::render")
+merge=$(delta "HdrMerger::merge_lmsr(_without_y)?")
+render=$(delta "Renderer::render(_with)?")
 inner=$(delta "Pipeline::render_inner")
 stats=$(awk -v i="$inner" -v m="$merge" -v r="$render" 'BEGIN { printf "%.0f", i - m - r }')
 total=$(awk -v d="$demosaic" -v i="$inner" 'BEGIN { printf "%.0f", d + i }')

@@ -714,11 +714,6 @@ pub fn run(args: &BenchArgs) -> Result<(), CmdError> {
         "both renderings (viewer not at the goal) on {} of {} timed frames",
         main.both_renderings, args.frames
     );
-    if isa == Isa::Scalar || speedups.is_some() {
-        println!(
-            "note: the render stage has no instruction-set selector; it runs the detected set"
-        );
-    }
     Ok(())
 }
 
