@@ -206,16 +206,9 @@ struct Job<'a> {
 #[inline(always)]
 pub(crate) fn transform_rows(c: &Coeffs, inp: [&[f32]; 4], out: [&mut [f32]; 4], y: &mut [f32]) {
     let n = y.len();
+    transform_rows_lmsr(c, inp, out, n);
     let [r, g, b, p] = inp.map(|s| &s[..n]);
-    let c = &c.0;
-    for (e, o) in out.into_iter().enumerate() {
-        let o = &mut o[..n];
-        let k = c[e];
-        for x in 0..n {
-            o[x] = k[0] * r[x] + k[1] * g[x] + k[2] * b[x] + k[3] * p[x];
-        }
-    }
-    let k = c[4];
+    let k = c.0[4];
     for x in 0..n {
         y[x] = k[0] * r[x] + k[1] * g[x] + k[2] * b[x] + k[3] * p[x];
     }
@@ -225,10 +218,9 @@ pub(crate) fn transform_rows(c: &Coeffs, inp: [&[f32]; 4], out: [&mut [f32]; 4],
 #[inline(always)]
 pub(crate) fn transform_rows_lmsr(c: &Coeffs, inp: [&[f32]; 4], out: [&mut [f32]; 4], n: usize) {
     let [r, g, b, p] = inp.map(|s| &s[..n]);
-    let c = &c.0;
     for (e, o) in out.into_iter().enumerate() {
         let o = &mut o[..n];
-        let k = c[e];
+        let k = c.0[e];
         for x in 0..n {
             o[x] = k[0] * r[x] + k[1] * g[x] + k[2] * b[x] + k[3] * p[x];
         }

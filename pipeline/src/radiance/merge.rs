@@ -179,19 +179,7 @@ impl HdrMerger {
         y: &mut Plane<f32>,
         mask: &mut Plane<u8>,
     ) -> Result<MergeReport, PipelineError> {
-        ColorTransform {
-            threads: 1,
-            ..*transform
-        }
-        .validate()?;
-        for p in &lmsr.planes {
-            check_plane("lmsr", p.width(), p.height(), window)?;
-        }
-        check_plane("y", y.width(), y.height(), window)?;
-        let inputs = prepare(window, response, Some(transform.coeffs()))?;
-        let [l, m, s, r] = &mut lmsr.planes;
-        let out = [l.data_mut(), m.data_mut(), s.data_mut(), r.data_mut()];
-        self.run(out, Some(y.data_mut()), mask, &inputs)
+        self.merge_lmsr_inner(window, response, transform, lmsr, Some(y), mask)
     }
 
     /// [`HdrMerger::merge_lmsr`] without the Y plane: for consumers that compute
@@ -205,6 +193,18 @@ impl HdrMerger {
         lmsr: &mut Rgbp<f32>,
         mask: &mut Plane<u8>,
     ) -> Result<MergeReport, PipelineError> {
+        self.merge_lmsr_inner(window, response, transform, lmsr, None, mask)
+    }
+
+    fn merge_lmsr_inner(
+        &self,
+        window: &ExposureWindow,
+        response: &Response,
+        transform: &ColorTransform,
+        lmsr: &mut Rgbp<f32>,
+        y: Option<&mut Plane<f32>>,
+        mask: &mut Plane<u8>,
+    ) -> Result<MergeReport, PipelineError> {
         ColorTransform {
             threads: 1,
             ..*transform
@@ -213,10 +213,13 @@ impl HdrMerger {
         for p in &lmsr.planes {
             check_plane("lmsr", p.width(), p.height(), window)?;
         }
+        if let Some(y) = &y {
+            check_plane("y", y.width(), y.height(), window)?;
+        }
         let inputs = prepare(window, response, Some(transform.coeffs()))?;
         let [l, m, s, r] = &mut lmsr.planes;
         let out = [l.data_mut(), m.data_mut(), s.data_mut(), r.data_mut()];
-        self.run(out, None, mask, &inputs)
+        self.run(out, y.map(|y| y.data_mut()), mask, &inputs)
     }
 
     fn run(
