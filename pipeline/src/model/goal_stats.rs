@@ -352,50 +352,28 @@ fn indices(
         }
     }
 
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
-    #[allow(clippy::too_many_arguments)]
-    unsafe fn avx2(
-        y: &[f32],
-        r: &[f32],
-        m: &[u8],
-        bc: Binner,
-        br: Binner,
-        ic: &mut [u32; RUN],
-        ir: &mut [u32; RUN],
-    ) {
-        body(y, r, m, bc, br, ic, ir)
+    /// `body` compiled with one target feature.
+    macro_rules! compiled_for {
+        ($name:ident, $arch:literal, $feature:literal) => {
+            #[cfg(target_arch = $arch)]
+            #[target_feature(enable = $feature)]
+            #[allow(clippy::too_many_arguments)]
+            unsafe fn $name(
+                y: &[f32],
+                r: &[f32],
+                m: &[u8],
+                bc: Binner,
+                br: Binner,
+                ic: &mut [u32; RUN],
+                ir: &mut [u32; RUN],
+            ) {
+                body(y, r, m, bc, br, ic, ir)
+            }
+        };
     }
-
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "sse4.1")]
-    #[allow(clippy::too_many_arguments)]
-    unsafe fn sse41(
-        y: &[f32],
-        r: &[f32],
-        m: &[u8],
-        bc: Binner,
-        br: Binner,
-        ic: &mut [u32; RUN],
-        ir: &mut [u32; RUN],
-    ) {
-        body(y, r, m, bc, br, ic, ir)
-    }
-
-    #[cfg(target_arch = "aarch64")]
-    #[target_feature(enable = "neon")]
-    #[allow(clippy::too_many_arguments)]
-    unsafe fn neon(
-        y: &[f32],
-        r: &[f32],
-        m: &[u8],
-        bc: Binner,
-        br: Binner,
-        ic: &mut [u32; RUN],
-        ir: &mut [u32; RUN],
-    ) {
-        body(y, r, m, bc, br, ic, ir)
-    }
+    compiled_for!(avx2, "x86_64", "avx2");
+    compiled_for!(sse41, "x86_64", "sse4.1");
+    compiled_for!(neon, "aarch64", "neon");
 
     match isa {
         // SAFETY: each arm first checks that the CPU has the feature (a cached atomic load);
