@@ -339,7 +339,12 @@ fn capture_loop(
         counters.captured.store(report.captured, Ordering::Relaxed);
     }
     report.source_dropped = src.stats().dropped;
-    report.strobe = settings.strobe.as_ref().map(|s| s.counts());
+    // The last request may still be pending on the strobe's thread: finish it first, so the
+    // counts are the run's.
+    report.strobe = settings.strobe.as_mut().map(|s| {
+        s.finish();
+        s.counts()
+    });
     Ok(report)
 }
 

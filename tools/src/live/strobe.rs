@@ -156,6 +156,8 @@ pub trait FrameStrobe: Send {
     fn frame(&mut self, last: Option<&FrameInfo>);
     /// Pulses started, and requests skipped (a pulse still on, or the line failed).
     fn counts(&self) -> (u64, u64);
+    /// No more frames: serves the request still pending, so [`FrameStrobe::counts`] is final.
+    fn finish(&mut self);
 }
 
 // Without the `gpio` feature only the tests drive a strobe (on a test pin).
@@ -271,15 +273,19 @@ impl FrameStrobe for StrobeThread {
     fn counts(&self) -> (u64, u64) {
         (self.shared.pulses.load(Ordering::Relaxed), self.skipped)
     }
-}
 
-impl Drop for StrobeThread {
-    fn drop(&mut self) {
-        // Closing the channel ends the thread after the pulse it serves.
+    fn finish(&mut self) {
+        // Closing the channel ends the thread after the pulse it serves (and the one queued).
         self.tx = None;
         if let Some(t) = self.thread.take() {
             let _ = t.join();
         }
+    }
+}
+
+impl Drop for StrobeThread {
+    fn drop(&mut self) {
+        self.finish();
     }
 }
 
@@ -367,7 +373,9 @@ mod tests {
 
     #[test]
     fn the_capture_loop_pulses_each_frame_for_its_exposure() {
-        // 20 fps (50 ms frames), a bracket of 2 and 8 ms, a 1 ms lead, at most 80% on.
+        // 10 fps (100 ms frames), a bracket of 2 and 8 ms, a 1 ms lead, at most 50% on: the
+        // longest pulse leaves 50 ms before the next request, room for a loaded machine (or
+        // qemu) to wake the strobe's thread late without a request finding it still busy.
         let entries = [0.002, 0.008].map(|e| BracketEntry {
             exposure_s: e,
             gain: 1.0,
@@ -376,20 +384,20 @@ mod tests {
             exposure: ExposureMode::Fixed(BracketSchedule::new(&entries).unwrap()),
             width: 32,
             height: 16,
-            fps: 20.0,
+            fps: 10.0,
             ..VirtualCameraConfig::new(Scenario::Moonlight)
         };
         let mut src: LiveSource = Box::new(VirtualCamera::new(config).unwrap());
         let mode = StrobeMode::Illuminator {
             lead: Duration::from_millis(1),
-            max_duty: 0.8,
+            max_duty: 0.5,
         };
         let log = Arc::new(Mutex::new(Vec::new()));
-        let strobe = StrobeThread::start(LogPin(log.clone()), mode, 0.05).unwrap();
-        let ring = FrameRing::new(src.format(), 2, Pacing::Realtime(20.0).overflow());
+        let strobe = StrobeThread::start(LogPin(log.clone()), mode, 0.1).unwrap();
+        let ring = FrameRing::new(src.format(), 2, Pacing::Realtime(10.0).overflow());
         let settings = CaptureSettings {
             frames: 8,
-            pacing: Pacing::Realtime(20.0),
+            pacing: Pacing::Realtime(10.0),
             auto: None,
             strobe: Some(Box::new(strobe)),
         };
@@ -406,16 +414,18 @@ mod tests {
             let ((rise, up), (fall, down)) = (log[1 + 2 * k], log[2 + 2 * k]);
             assert!(up && !down, "frame {k}");
             let width = fall - rise;
-            // The first cycle's exposures are not known yet: a whole interval, capped at 80%
-            // of 50 ms; then 1 ms + 2 ms and 1 ms + 8 ms in turn.
+            // The first cycle's exposures are not known yet: a whole interval, capped at 50%
+            // of 100 ms; then 1 ms + 2 ms and 1 ms + 8 ms in turn.
             let want = match k {
-                0 | 1 => Duration::from_millis(40),
+                0 | 1 => Duration::from_millis(50),
                 _ if k % 2 == 0 => Duration::from_millis(3),
                 _ => Duration::from_millis(9),
             };
-            // Software timing on a shared machine: never short, at most a sleep's slack long.
+            // Software timing on a shared machine: never short; late wake-ups make it longer
+            // (the cap itself is checked on a fake clock in the platform's Strobe tests), but
+            // never into the next frame's request.
             assert!(
-                width >= want && width < want + Duration::from_millis(15),
+                width >= want && width < want + Duration::from_millis(45),
                 "frame {k}: {width:?}, want {want:?}"
             );
         }
