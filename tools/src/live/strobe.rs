@@ -421,11 +421,15 @@ mod tests {
                 _ if k % 2 == 0 => Duration::from_millis(3),
                 _ => Duration::from_millis(9),
             };
-            // Software timing on a shared machine: never short; late wake-ups make it longer
-            // (the cap itself is checked on a fake clock in the platform's Strobe tests), but
-            // never into the next frame's request.
+            // Software timing on a shared machine, seen through the test pin's own clock: the
+            // strobe times the pulse from its clock reading just before the rise, the pin
+            // stamps the rise a little later, so the logged width can be short by that gap
+            // (75 us seen in CI): 1 ms of slack below. Late wake-ups make it longer, never into
+            // the next frame's request. (The exact width and the cap are checked on a fake
+            // clock in the platform's Strobe tests.)
             assert!(
-                width >= want && width < want + Duration::from_millis(45),
+                width + Duration::from_millis(1) >= want
+                    && width < want + Duration::from_millis(45),
                 "frame {k}: {width:?}, want {want:?}"
             );
         }
