@@ -386,7 +386,7 @@ fn run_once(
     // The whole loop runs on one of the pipeline's pool threads (`Pipeline::install`): the
     // frames then enter the pool without injecting a job from outside, which is what
     // allocates with several threads (pipeline/src/pipeline.rs), as a live loop would run.
-    let timed = p.install(|p| -> Result<_, CmdError> {
+    p.install(|p| -> Result<RunResult, CmdError> {
         let mut out = vec![0u8; 3 * w * h];
         let mut stages: [Vec<f64>; 5] = std::array::from_fn(|_| Vec::with_capacity(spec.frames));
         let mut total = Vec::with_capacity(spec.frames);
@@ -447,7 +447,7 @@ fn run_once(
         let cpu_ns = cpu0
             .zip(cpu_clock::ns(cpu_clock::PROCESS))
             .map(|(a, b)| b.saturating_sub(a));
-        Ok((
+        Ok(RunResult {
             stages,
             total,
             unattributed,
@@ -455,32 +455,10 @@ fn run_once(
             cpu_ns,
             main_cpu,
             allocations,
-            both,
+            both_renderings: both,
             pipeline_rss_mib,
-        ))
-    })?;
-    let (
-        stages,
-        total,
-        unattributed,
-        loop_s,
-        cpu_ns,
-        main_cpu,
-        allocations,
-        both,
-        pipeline_rss_mib,
-    ) = timed;
-    Ok(RunResult {
-        stages,
-        total,
-        unattributed,
-        loop_s,
-        cpu_ns,
-        main_cpu,
-        allocations,
-        both_renderings: both,
-        pipeline_rss_mib,
-        isa: [spec.isa, spec.isa, spec.isa],
+            isa: [spec.isa, spec.isa, spec.isa],
+        })
     })
 }
 
