@@ -18,6 +18,7 @@ pub mod color;
 pub mod demosaic;
 pub mod error;
 pub mod frame;
+mod fused;
 pub mod isa;
 pub mod model;
 pub mod pipeline;

@@ -6,6 +6,12 @@
 //! goal histograms, adaptation step from the frame timestamps, both renderings, tone
 //! mapping, kappa, RGB8). A still with several exposures pushes each and renders once.
 //!
+//! Two orders of the render: the first frame (and every frame with `fused = false`) runs
+//! each stage over the whole frame, the goal and the tone mapper's analysis of the frame
+//! before its render; every later frame runs the fused row pass (`fused.rs`): merge, counts
+//! and render per row while the row is in cache, with the goal and the tone analysis of the
+//! previous frame (docs/model.md, "The fused pass").
+//!
 //! Every buffer is made in [`Pipeline::new`] from the geometry, the CFA tile and plain
 //! calibration structs ([`SensorParams`], [`DisplayParams`]); with `threads = 1` a frame
 //! allocates nothing (`tests/alloc_pipeline.rs` counts). With more threads the pipeline owns
@@ -25,6 +31,7 @@ use crate::color::ColorTransform;
 use crate::demosaic::{DemosaicConfig, Demosaicer};
 use crate::error::PipelineError;
 use crate::frame::{FrameMeta, MosaicView};
+use crate::fused::FusedRows;
 use crate::isa::Isa;
 use crate::model::adaptation::{
     AdaptationParams, AdaptationReport, AdaptationState, Class, GoalHistogram, Thresholds,
@@ -75,6 +82,12 @@ pub struct PipelineSettings {
     /// render), overriding
     /// `demosaic.isa`; `None` keeps each stage's own (detected) choice. `mesopic bench --isa`.
     pub isa: Option<Isa>,
+    /// Render video frames in the fused row pass (`fused.rs`: merge, counts and render per
+    /// row, the goal and the tone mapper's analysis from the previous frame); `false` runs
+    /// every frame in the two-pass order (each frame analysed before it is rendered, every
+    /// stage timed on its own: `mesopic bench --two-pass`). The first frame is two-pass
+    /// either way.
+    pub fused: bool,
 }
 
 impl Default for PipelineSettings {
@@ -89,6 +102,7 @@ impl Default for PipelineSettings {
             start: StartState::AdaptedToGoal,
             measure_stages: false,
             isa: None,
+            fused: true,
         }
     }
 }
@@ -103,6 +117,12 @@ pub struct StageTimings {
     /// The adaptation step itself (goal from the histograms, thresholds advanced).
     pub adapt_us: f64,
     pub render_us: f64,
+    /// The fused pass (merge, LMSR, goal counts and render, row by row); 0 on two-pass frames,
+    /// whose `merge_us`, `stats_us` and `render_us` are 0 on fused frames.
+    pub fused_us: f64,
+    /// After a fused pass: the goal from its counts and the tone mapper's analysis of its
+    /// samples, both for the next frame.
+    pub analysis_us: f64,
 }
 
 /// What one frame did: small and `Copy`, for the tools' reports.
@@ -149,6 +169,10 @@ pub struct Pipeline {
     /// Shared (`Arc`) so that [`Pipeline::install`] can enter it while lending `self`.
     pool: Option<std::sync::Arc<rayon::ThreadPool>>,
     last_demosaic_us: f64,
+    /// The fused pass's row buffers.
+    fused: FusedRows,
+    /// The goal counted on the last frame: the next fused frame renders with it.
+    next_goal: Option<Thresholds>,
 }
 
 /// `Demosaicer` has no `Debug`; this wrapper gives the pipeline one.
@@ -210,6 +234,7 @@ impl Pipeline {
         let cones = GoalHistogram::new(&settings.adaptation, Class::Cones)?;
         let rods = GoalHistogram::new(&settings.adaptation, Class::Rods)?;
         let mut counter = GoalCounter::new(width, height, threads, &cones, &rods)?;
+        let counter_rows = counter.rows_per_band();
         let mut renderer = Renderer::new(width, height, display, render)?;
         if let Some(isa) = settings.isa {
             counter = counter.with_isa(isa)?;
@@ -235,8 +260,10 @@ impl Pipeline {
             last_timestamp_s: None,
             renderer,
             pool,
+            fused: FusedRows::new(width, height.div_ceil(counter_rows)),
             settings: PipelineSettings { render, ..settings },
             last_demosaic_us: 0.0,
+            next_goal: None,
         })
     }
 
@@ -252,11 +279,12 @@ impl Pipeline {
     pub fn settings(&self) -> &PipelineSettings {
         &self.settings
     }
-    /// The last merged LMSR (model units).
+    /// The LMSR (model units) of the last two-pass frame: a still, the first frame, or any
+    /// frame with `fused = false` (the fused pass keeps LMSR in row buffers only).
     pub fn lmsr(&self) -> &Rgbp<f32> {
         &self.lmsr
     }
-    /// The last merged photopic luminance `Y = l L + m M`, cd/m^2, computed from the LMSR
+    /// The photopic luminance `Y = l L + m M` (cd/m^2) of [`Pipeline::lmsr`], computed from its
     /// planes (the per-frame path has no Y plane: the goal counter and the renderer compute Y
     /// where they read it). Allocates the plane it returns: for dumps and tests, not per frame.
     pub fn luminance(&self) -> Plane<f32> {
@@ -267,7 +295,8 @@ impl Pipeline {
         // Cannot fail: w * h values.
         Plane::from_vec(w, h, data).unwrap_or_else(|| Plane::new(w, h))
     }
-    /// The last saturation mask (bit c: channel c saturated in every exposure).
+    /// The saturation mask of the last two-pass frame (bit c: channel c saturated in every
+    /// exposure), as [`Pipeline::lmsr`].
     pub fn mask(&self) -> &Plane<u8> {
         &self.mask
     }
@@ -290,6 +319,7 @@ impl Pipeline {
         self.window.clear();
         self.state = None;
         self.last_timestamp_s = None;
+        self.next_goal = None;
         self.renderer.reset();
     }
 
@@ -401,6 +431,121 @@ impl Pipeline {
         meta: &FrameMeta,
         out: &mut [u8],
     ) -> Result<FrameReport, PipelineError> {
+        match self.next_goal {
+            Some(goal) if self.settings.fused && self.renderer.rows_ready() => {
+                self.render_fused(meta, goal, out)
+            }
+            _ => self.render_two_pass(meta, out),
+        }
+    }
+
+    /// The viewer's step to the frame's timestamp toward `goal` (starting from
+    /// `settings.start` on the first frame): the thresholds now, the clamp report and the
+    /// time since the previous frame.
+    fn advance(
+        &mut self,
+        goal: Thresholds,
+        meta: &FrameMeta,
+    ) -> Result<(Thresholds, AdaptationReport, Option<f64>), PipelineError> {
+        let p = &self.settings.adaptation;
+        let ts = meta.timestamp_ns as f64 * 1e-9;
+        let state = match self.state.as_mut() {
+            Some(s) => s,
+            None => {
+                let s = match self.settings.start {
+                    StartState::AdaptedToGoal => {
+                        AdaptationState::explicit(p, goal.cones, goal.rods)?
+                    }
+                    StartState::AdaptedTo { y, r } => AdaptationState::adapted_to(p, y, r)?,
+                    StartState::Explicit(t) => AdaptationState::explicit(p, t.cones, t.rods)?,
+                };
+                self.state.insert(s)
+            }
+        };
+        state.advance_to(p, goal, ts);
+        let dt = self.last_timestamp_s.map(|prev| (ts - prev).max(0.0));
+        self.last_timestamp_s = Some(ts);
+        Ok((state.thresholds(), state.report, dt))
+    }
+
+    /// The fused pass (`fused.rs`) with the previous frame's `goal` and tone analysis.
+    fn render_fused(
+        &mut self,
+        meta: &FrameMeta,
+        goal: Thresholds,
+        out: &mut [u8],
+    ) -> Result<FrameReport, PipelineError> {
+        let timed = self.settings.measure_stages;
+        let t = timed.then(Instant::now);
+        let (now, adaptation, dt) = self.advance(goal, meta)?;
+        let adapt_us = us(t);
+
+        let t = timed.then(Instant::now);
+        let weights = self.sensor.color.photopic;
+        let rows = self.counter.rows_per_band();
+        let merge = self
+            .merger
+            .rows(&self.window, &self.sensor.response, &self.sensor.color)?;
+        let exposures = merge.exposures();
+        let view = View { now, goal };
+        let Some((render, parts)) = self.renderer.begin_rows(&view, weights, rows)? else {
+            return Err(PipelineError::value(
+                "fused pass",
+                "the renderer cannot render rows (checked by rows_ready)",
+            ));
+        };
+        let counts = self.counter.bands(&self.cones, &self.rods)?;
+        let totals = self.fused.run(
+            &merge,
+            &render,
+            counts,
+            parts,
+            weights,
+            self.height,
+            rows,
+            self.settings.threads,
+            out,
+        );
+        drop(render);
+        let fused_us = us(t);
+
+        let t = timed.then(Instant::now);
+        self.counter.finish(&mut self.cones, &mut self.rods)?;
+        self.next_goal = Some(Thresholds {
+            cones: self.cones.goal(),
+            rods: self.rods.goal(),
+        });
+        self.renderer.end_rows(totals.stats, dt);
+        let analysis_us = us(t);
+        Ok(FrameReport {
+            sequence: meta.sequence,
+            exposures,
+            state: now,
+            goal,
+            saturated_pixels: totals.saturated,
+            visible_pixels: totals.visible,
+            kappa_mean: if totals.visible > 0 {
+                totals.kappa_sum / totals.visible as f64
+            } else {
+                0.0
+            },
+            adaptation,
+            timings: StageTimings {
+                demosaic_us: self.last_demosaic_us,
+                adapt_us,
+                fused_us,
+                analysis_us,
+                ..StageTimings::default()
+            },
+        })
+    }
+
+    /// Merge, counts, adaptation step and the two-pass render, each over the whole frame.
+    fn render_two_pass(
+        &mut self,
+        meta: &FrameMeta,
+        out: &mut [u8],
+    ) -> Result<FrameReport, PipelineError> {
         let timed = self.settings.measure_stages;
         let t = timed.then(Instant::now);
         // No Y plane: the goal counter and the renderer compute Y = l L + m M where they read
@@ -428,26 +573,9 @@ impl Pipeline {
             cones: self.cones.goal(),
             rods: self.rods.goal(),
         };
-        let p = &self.settings.adaptation;
-        let ts = meta.timestamp_ns as f64 * 1e-9;
-        let state = match self.state.as_mut() {
-            Some(s) => s,
-            None => {
-                let s = match self.settings.start {
-                    StartState::AdaptedToGoal => {
-                        AdaptationState::explicit(p, goal.cones, goal.rods)?
-                    }
-                    StartState::AdaptedTo { y, r } => AdaptationState::adapted_to(p, y, r)?,
-                    StartState::Explicit(t) => AdaptationState::explicit(p, t.cones, t.rods)?,
-                };
-                self.state.insert(s)
-            }
-        };
-        state.advance_to(p, goal, ts);
-        let now = state.thresholds();
-        let adaptation = state.report;
-        let dt = self.last_timestamp_s.map(|prev| (ts - prev).max(0.0));
-        self.last_timestamp_s = Some(ts);
+        // The next fused frame renders with this frame's goal.
+        self.next_goal = Some(goal);
+        let (now, adaptation, dt) = self.advance(goal, meta)?;
         let adapt_us = us(t);
 
         let t = timed.then(Instant::now);
@@ -476,6 +604,7 @@ impl Pipeline {
                 stats_us,
                 adapt_us,
                 render_us,
+                ..StageTimings::default()
             },
         })
     }
@@ -582,6 +711,99 @@ mod tests {
         let first = first.unwrap();
         assert!(first < 0.5, "{first}");
         assert!((last - 1.0).abs() < 0.01, "{last}");
+    }
+
+    /// A 64x40 mosaic with a bright window and a gradient (a frame with structure for the
+    /// tone mapper), scaled by `gain`.
+    fn textured(w: usize, h: usize, gain: f64) -> Vec<u16> {
+        let tile = CfaTile::default();
+        (0..w * h)
+            .map(|i| {
+                let (x, y) = (i % w, i / w);
+                let base = 40.0 + 30.0 * x as f64 + if x > 40 && y < 16 { 2500.0 } else { 0.0 };
+                let p = if tile.channel_at(x, y) == crate::cfa::Channel::P {
+                    2.0
+                } else {
+                    1.0
+                };
+                (base * p * gain).min(4095.0) as u16
+            })
+            .collect()
+    }
+
+    #[test]
+    fn fused_frames_render_with_the_previous_frames_goal() {
+        // The same frames through a fused and a two-pass pipeline. The first frame is two-pass
+        // in both, so the reports agree; from then on the fused frame t renders with (and its
+        // viewer steps toward) the goal the two-pass pipeline counted on frame t - 1, bit for
+        // bit (the fused rows count the same samples), and the picture differs only by that
+        // lag: the static frames before the 8x step down at frame 6 are the same bytes (the
+        // same goal and tone analysis), frame 6 is rendered with the bright frame's goal and
+        // grid (measured: a mean difference of 67 codes), and the tone mapper's temporal
+        // filters then bring the two back together (7.0, 5.7, 4.6 codes).
+        let (w, h) = (64, 40);
+        let make = |fused: bool, threads: usize| {
+            let sensor = SensorParams {
+                response: Response::linear(4095).unwrap(),
+                color: ColorTransform::new(Mat4::IDENTITY, 1.0).unwrap(),
+            };
+            let settings = PipelineSettings {
+                start: StartState::AdaptedTo { y: 1e4, r: None },
+                // One exposure a frame: no window-filling transient in the first frames.
+                exposures: 1,
+                threads,
+                fused,
+                ..PipelineSettings::default()
+            };
+            Pipeline::new(
+                w,
+                h,
+                CfaTile::default(),
+                sensor,
+                DisplayParams::default(),
+                settings,
+            )
+            .unwrap()
+        };
+        let frames: Vec<Vec<u16>> = (0..10)
+            .map(|f| textured(w, h, if f < 6 { 1.0 } else { 0.125 }))
+            .collect();
+        for threads in [1, 2] {
+            let (mut a, mut b) = (make(true, threads), make(false, threads));
+            let (mut oa, mut ob) = (vec![0u8; 3 * w * h], vec![0u8; 3 * w * h]);
+            let (mut prev_goal, mut prev_diff) = (None, f64::INFINITY);
+            for (f, raw) in frames.iter().enumerate() {
+                let v = MosaicView::packed(raw, w, h, 12).unwrap();
+                let m = meta(f as u64, f as f64 * 0.1, 0.01);
+                let ra = a.process(&v, &m, &mut oa).unwrap();
+                let rb = b.process(&v, &m, &mut ob).unwrap();
+                if f == 0 {
+                    assert_eq!(ra, rb, "the first frame is two-pass in both");
+                } else {
+                    assert_eq!(Some(ra.goal), prev_goal, "frame {f}: the lagged goal");
+                    assert!(ra.timings.merge_us == 0.0 && ra.exposures == rb.exposures);
+                    assert_eq!(ra.saturated_pixels, rb.saturated_pixels);
+                    let diff = oa
+                        .iter()
+                        .zip(&ob)
+                        .map(|(&x, &y)| u64::from(x.abs_diff(y)))
+                        .sum::<u64>() as f64
+                        / oa.len() as f64;
+                    if f < 6 {
+                        assert!(diff < 0.5, "frame {f}: mean |difference| {diff}");
+                    }
+                    if f == 6 {
+                        assert!(diff > 2.0, "frame {f}: the step shows one frame late");
+                    }
+                    if f > 6 {
+                        // The tone mapper's temporal filters then converge again.
+                        assert!(diff < prev_diff, "frame {f}: {diff} after {prev_diff}");
+                    }
+                    prev_diff = diff;
+                }
+                prev_goal = Some(rb.goal);
+            }
+        }
     }
 
     #[test]

@@ -16,9 +16,14 @@
 #   stats+adapt Pipeline::render_inner minus merge_lmsr and render (the goal counter, the
 #               adaptation step)
 #   total       push_exposure + render_inner
+# By default the bench runs fused frames (pipeline/src/fused.rs): the table then shows the
+# fused pass (FusedRows::run) and its parts (MergeRows::row, CountBand::row,
+# RenderRows::row), and the adaptation step + the analyses for the next frame (render_inner
+# minus the pass). TWO_PASS=1 runs `mesopic bench --two-pass` and gives the stages above.
 #
 # Usage: tools/bench/callgrind.sh [WxH] [ISA] [EXPOSURES]   (default 320x184 auto 3)
 # Env: MESOPIC (binary; default: build release into $CARGO_TARGET_DIR or target),
+#      TWO_PASS=1 (the two-pass order's stages),
 #      REUSE=1 (reuse the callgrind files already in OUT),
 #      F1/F2 (timed frames of the two runs, default 4 and 12), WARM (warm-up, default 4),
 #      OUT (folder for the callgrind files, default a temp folder).
@@ -43,14 +48,14 @@ H=${SIZE#*x}
 command -v valgrind >/dev/null || { echo "callgrind.sh: valgrind is not installed" >&2; exit 2; }
 
 run() { # frames -> callgrind file (REUSE=1 keeps an existing one)
-    local f=$1 file="$OUT/callgrind.$SIZE.$ISA.$1"
+    local f=$1 file="$OUT/callgrind.$SIZE.$ISA.${TWO_PASS:+two-pass.}$1"
     if [[ -n "${REUSE:-}" && -s "$file" ]]; then
         echo "$file"
         return
     fi
     valgrind --tool=callgrind --callgrind-out-file="$file" \
         "$MESOPIC" bench --size "$SIZE" --exposures "$EXPOSURES" --threads 1 --isa "$ISA" \
-        --frames "$f" --warm-up "$WARM" >/dev/null 2>"$file.log" \
+        --frames "$f" --warm-up "$WARM" ${TWO_PASS:+--two-pass} >/dev/null 2>"$file.log" \
         || { echo "callgrind.sh: valgrind run failed, see $file.log" >&2; exit 1; }
     echo "$file"
 }
@@ -83,11 +88,26 @@ per_px() { # Ir difference -> instructions per pixel per frame
 delta() { awk -v b="$(incl "$B" "$1")" -v a="$(incl "$A" "$1")" 'BEGIN { printf "%.0f", b - a }'; }
 
 demosaic=$(delta "Pipeline::push_exposure")
-merge=$(delta "HdrMerger::merge_lmsr(_without_y)?")
-render=$(delta "Renderer::render(_with)?")
 inner=$(delta "Pipeline::render_inner")
-stats=$(awk -v i="$inner" -v m="$merge" -v r="$render" 'BEGIN { printf "%.0f", i - m - r }')
 total=$(awk -v d="$demosaic" -v i="$inner" 'BEGIN { printf "%.0f", d + i }')
+if [[ -n "${TWO_PASS:-}" ]]; then
+    merge=$(delta "HdrMerger::merge_lmsr(_without_y)?")
+    render=$(delta "Renderer::render(_with)?")
+    stats=$(awk -v i="$inner" -v m="$merge" -v r="$render" 'BEGIN { printf "%.0f", i - m - r }')
+    rows=("demosaic:$demosaic" "merge_lmsr:$merge" "statistics + adaptation:$stats"
+        "render:$render" "total:$total")
+else
+    # The fused pass and its parts (one call per row each, never inlined), then the
+    # adaptation step and the analyses for the next frame (the rest of render_inner).
+    fused=$(delta "FusedRows::run")
+    merge=$(delta "MergeRows::row")
+    count=$(delta "CountBand::row")
+    render=$(delta "RenderRows::row")
+    rest=$(awk -v i="$inner" -v f="$fused" 'BEGIN { printf "%.0f", i - f }')
+    rows=("demosaic:$demosaic" "fused pass:$fused" "- merge_lmsr rows:$merge"
+        "- goal count rows:$count" "- render rows:$render"
+        "adaptation + analysis:$rest" "total:$total")
+fi
 isa_used=$("$MESOPIC" bench --size 16x16 --frames 1 --warm-up 0 --threads 1 --isa "$ISA" --json \
     | sed -n 's/.*"isa":"\([^"]*\)".*/\1/p')
 
@@ -96,8 +116,7 @@ echo "${SIZE}, ${EXPOSURES} exposures, 1 thread, isa ${isa_used}, $frames steady
 echo
 echo "| stage | instructions / pixel | instructions / frame |"
 echo "| --- | ---: | ---: |"
-for row in "demosaic:$demosaic" "merge_lmsr:$merge" "statistics + adaptation:$stats" \
-    "render:$render" "total:$total"; do
+for row in "${rows[@]}"; do
     name=${row%:*}
     n=${row##*:}
     printf '| %s | %s | %s |\n' "$name" "$(per_px "$n")" \

@@ -8,7 +8,21 @@ use common::run;
 use serde_json::Value;
 
 /// The stages `mesopic bench` reports, in path order.
-const STAGES: [&str; 5] = [
+const STAGES: [&str; 7] = [
+    "demosaic",
+    "merge_lmsr",
+    "statistics",
+    "adaptation",
+    "render",
+    "fused",
+    "analysis",
+];
+
+/// The stages a fused frame runs (every timed frame by default: the warm-up runs the first).
+const FUSED: [&str; 4] = ["demosaic", "adaptation", "fused", "analysis"];
+
+/// The stages a two-pass frame runs (`--two-pass`).
+const TWO_PASS: [&str; 5] = [
     "demosaic",
     "merge_lmsr",
     "statistics",
@@ -90,12 +104,12 @@ fn json_has_the_contract_zero_allocations_and_stages_that_add_up() {
         (sum_mean + un - t_mean).abs() <= 1e-6 * t_mean.max(1.0),
         "stages {sum_mean} + unattributed {un} != total {t_mean}"
     );
-    // fps over the loop is about 1 / mean frame time (the loop is nothing but frames).
+    // fps over the loop is at most 1 / mean frame time (the loop is nothing but frames and
+    // their bookkeeping; on a loaded machine a preemption between two frames makes the loop
+    // longer than its frames, by 35% in 5 frames once, so only a loose lower bound).
     let fps = num(&v, "fps");
-    assert!(
-        (fps * t_mean * 1e-3 - 1.0).abs() < 0.3,
-        "fps {fps}, mean {t_mean} ms"
-    );
+    let r = fps * t_mean * 1e-3;
+    assert!(r <= 1.01 && r > 0.2, "fps {fps}, mean {t_mean} ms");
 }
 
 #[test]
@@ -140,9 +154,11 @@ fn one_thread_allocates_nothing_and_simd_beats_the_scalar_reference() {
     assert_eq!(v["threads"], 1);
     assert_eq!(num(&v, "allocations_per_frame"), 0.0, "{v}");
     let speed = &v["speedup_vs_scalar"];
-    for name in STAGES {
+    for name in FUSED {
         assert!(num(speed, name) > 0.0, "{name}: {speed}");
     }
+    // A stage neither run timed has no ratio.
+    assert!(speed["merge_lmsr"].is_null(), "{speed}");
     // How much faster the SIMD kernels are is a measurement (docs/perf.md), not asserted: a
     // wall-clock ratio depends on the machine's load, and under qemu NEON is emulated.
     assert!(
@@ -171,23 +187,40 @@ fn one_thread_allocates_nothing_and_simd_beats_the_scalar_reference() {
 
 #[test]
 fn the_table_names_every_stage() {
-    let (code, out, err) = run(&[
-        "bench",
-        "--size",
-        "160x92",
-        "--frames",
-        "2",
-        "--warm-up",
-        "3",
-        "--threads",
-        "1",
-    ]);
-    assert_eq!(code, 0, "{err}");
-    for name in STAGES.iter().chain(&["total"]) {
-        assert!(
-            out.lines().any(|l| l.starts_with(name)),
-            "no {name} row: {out}"
-        );
+    let table = |extra: &[&str]| {
+        let mut args = vec![
+            "bench",
+            "--size",
+            "160x92",
+            "--frames",
+            "2",
+            "--warm-up",
+            "3",
+            "--threads",
+            "1",
+        ];
+        args.extend_from_slice(extra);
+        let (code, out, err) = run(&args);
+        assert_eq!(code, 0, "{err}");
+        out
+    };
+    let row = |out: &str, name: &str| {
+        out.lines()
+            .any(|l| l.split_whitespace().next() == Some(name))
+    };
+    // Fused frames by default, every stage on its own with --two-pass; no row for a stage
+    // no timed frame ran.
+    let two = table(&["--two-pass"]);
+    for name in TWO_PASS.iter().chain(&["total"]) {
+        assert!(row(&two, name), "no {name} row: {two}");
+    }
+    assert!(!row(&two, "fused"), "{two}");
+    let out = table(&[]);
+    for name in FUSED.iter().chain(&["total"]) {
+        assert!(row(&out, name), "no {name} row: {out}");
+    }
+    for name in ["merge_lmsr", "statistics", "render"] {
+        assert!(!row(&out, name), "a {name} row: {out}");
     }
     assert!(
         out.contains("allocations per frame in steady state: 0"),

@@ -238,6 +238,98 @@ impl GoalCounter {
             count_band(isa, w, job, bc, br);
         });
         drop(jobs);
+        self.finish(cones, rods)
+    }
+}
+
+/// One band's counts, lent to the pipeline's fused pass ([`GoalCounter::bands`]), which
+/// counts each row as it produces it (while the row is in L1) instead of reading the frame's
+/// planes again.
+pub(crate) struct CountBand<'a> {
+    cones: &'a mut [u32],
+    rods: &'a mut [u32],
+    row: &'a mut [f32],
+    bc: Binner,
+    br: Binner,
+    isa: Isa,
+}
+
+impl CountBand<'_> {
+    /// Counts row `y` of the frame from its L, M, R and mask rows (`Y = l L + m M`); rows off
+    /// the sampling grid (`y % SAMPLE_STEP != 0`) count nothing, as in [`GoalCounter::count_lm`].
+    // Not inlined: one call per row, and `tools/bench/callgrind.sh` attributes the fused
+    // pass's instructions to its parts by these functions.
+    #[inline(never)]
+    pub(crate) fn row(
+        &mut self,
+        y: usize,
+        l: &[f32],
+        m: &[f32],
+        weights: PhotopicWeights,
+        r: &[f32],
+        mask: &[u8],
+    ) {
+        if y % SAMPLE_STEP != 0 {
+            return;
+        }
+        for ((yv, &lv), &mv) in self.row.iter_mut().zip(l).zip(m) {
+            *yv = weights.l * lv + weights.m * mv;
+        }
+        count_row(
+            self.isa, self.row, r, mask, self.bc, self.br, self.cones, self.rods,
+        );
+    }
+}
+
+impl GoalCounter {
+    /// Rows per band of [`GoalCounter::bands`] (a multiple of the sampling step).
+    pub(crate) fn rows_per_band(&self) -> usize {
+        self.rows_per_band
+    }
+
+    /// Zeroes the counts and lends one [`CountBand`] per band of
+    /// [`GoalCounter::rows_per_band`] rows, for the bins of `cones` and `rods`; then
+    /// [`GoalCounter::finish`] sums them.
+    pub(crate) fn bands(
+        &mut self,
+        cones: &GoalHistogram,
+        rods: &GoalHistogram,
+    ) -> Result<heapless::Vec<CountBand<'_>, MAX_BANDS>, PipelineError> {
+        let (bc, br) = (cones.binner(), rods.binner());
+        if bc.zeros as usize + 1 != self.cone_len || br.zeros as usize + 1 != self.rod_len {
+            return Err(PipelineError::value(
+                "goal histogram",
+                "its bins changed since the goal counter was made",
+            ));
+        }
+        self.counts.iter_mut().for_each(|c| *c = 0);
+        let isa = self.isa;
+        let mut out = heapless::Vec::new();
+        for (counts, row) in self
+            .counts
+            .chunks_mut(2 * (self.cone_len + self.rod_len))
+            .zip(self.y_rows.chunks_mut(self.width))
+        {
+            let (cones, rods) = counts.split_at_mut(2 * self.cone_len);
+            // Cannot fail: `new` made at most `MAX_BANDS` bands.
+            let _ = out.push(CountBand {
+                cones,
+                rods,
+                row,
+                bc,
+                br,
+                isa,
+            });
+        }
+        Ok(out)
+    }
+
+    /// Resets `cones` and `rods` to the counts of the bands lent by [`GoalCounter::bands`].
+    pub(crate) fn finish(
+        &self,
+        cones: &mut GoalHistogram,
+        rods: &mut GoalHistogram,
+    ) -> Result<(), PipelineError> {
         cones.reset();
         rods.reset();
         for counts in self.counts.chunks(2 * (self.cone_len + self.rod_len)) {
@@ -255,8 +347,6 @@ impl GoalCounter {
 
 /// Counts the sampled pixels of one band (its first row is a sampled row).
 fn count_band(isa: Isa, width: usize, job: &mut Job, bc: Binner, br: Binner) {
-    let mut ic = [0u32; RUN];
-    let mut ir = [0u32; RUN];
     let row_step = SAMPLE_STEP * width;
     let mut start = 0;
     while start < job.r.len() {
@@ -275,45 +365,64 @@ fn count_band(isa: Isa, width: usize, job: &mut Job, bc: Binner, br: Binner) {
                 row
             }
         };
-        // Runs of RUN samples, i.e. RUN * SAMPLE_STEP pixels; the last run may be short.
-        for x0 in (0..width).step_by(RUN * SAMPLE_STEP) {
-            let x1 = (x0 + RUN * SAMPLE_STEP).min(width);
-            let n = (x1 - x0).div_ceil(SAMPLE_STEP);
-            if n == RUN {
-                indices(
-                    isa,
-                    &y[x0..x1],
-                    &r[x0..x1],
-                    &m[x0..x1],
-                    bc,
-                    br,
-                    &mut ic,
-                    &mut ir,
-                );
-            } else {
-                for k in 0..n {
-                    let x = x0 + k * SAMPLE_STEP;
-                    ic[k] = bc.index(y[x], m[x] != 0);
-                    ir[k] = br.index(r[x], m[x] != 0);
-                }
-            }
-            // Two copies of each histogram, even samples into the first, odd into the second:
-            // neighbouring samples often fall into the same bin, and two increments of one
-            // counter in a row wait for each other's store; alternating copies halves that.
-            let (c0, c1) = job.cones.split_at_mut(job.cones.len() / 2);
-            let (r0, r1) = job.rods.split_at_mut(job.rods.len() / 2);
-            for k in (0..n & !1).step_by(2) {
-                c0[ic[k] as usize] += 1;
-                c1[ic[k + 1] as usize] += 1;
-                r0[ir[k] as usize] += 1;
-                r1[ir[k + 1] as usize] += 1;
-            }
-            if n % 2 == 1 {
-                c0[ic[n - 1] as usize] += 1;
-                r0[ir[n - 1] as usize] += 1;
+        count_row(isa, y, r, m, bc, br, job.cones, job.rods);
+        start += row_step;
+    }
+}
+
+/// Counts the samples of one sampled row (`y`, `r`, `mask` of one row): every
+/// `SAMPLE_STEP`-th pixel from the first.
+#[allow(clippy::too_many_arguments)]
+fn count_row(
+    isa: Isa,
+    y: &[f32],
+    r: &[f32],
+    m: &[u8],
+    bc: Binner,
+    br: Binner,
+    cones: &mut [u32],
+    rods: &mut [u32],
+) {
+    let width = y.len();
+    let mut ic = [0u32; RUN];
+    let mut ir = [0u32; RUN];
+    // Runs of RUN samples, i.e. RUN * SAMPLE_STEP pixels; the last run may be short.
+    for x0 in (0..width).step_by(RUN * SAMPLE_STEP) {
+        let x1 = (x0 + RUN * SAMPLE_STEP).min(width);
+        let n = (x1 - x0).div_ceil(SAMPLE_STEP);
+        if n == RUN {
+            indices(
+                isa,
+                &y[x0..x1],
+                &r[x0..x1],
+                &m[x0..x1],
+                bc,
+                br,
+                &mut ic,
+                &mut ir,
+            );
+        } else {
+            for k in 0..n {
+                let x = x0 + k * SAMPLE_STEP;
+                ic[k] = bc.index(y[x], m[x] != 0);
+                ir[k] = br.index(r[x], m[x] != 0);
             }
         }
-        start += row_step;
+        // Two copies of each histogram, even samples into the first, odd into the second:
+        // neighbouring samples often fall into the same bin, and two increments of one
+        // counter in a row wait for each other's store; alternating copies halves that.
+        let (c0, c1) = cones.split_at_mut(cones.len() / 2);
+        let (r0, r1) = rods.split_at_mut(rods.len() / 2);
+        for k in (0..n & !1).step_by(2) {
+            c0[ic[k] as usize] += 1;
+            c1[ic[k + 1] as usize] += 1;
+            r0[ir[k] as usize] += 1;
+            r1[ir[k + 1] as usize] += 1;
+        }
+        if n % 2 == 1 {
+            c0[ic[n - 1] as usize] += 1;
+            r0[ir[n - 1] as usize] += 1;
+        }
     }
 }
 

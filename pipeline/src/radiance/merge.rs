@@ -99,6 +99,38 @@ struct Inputs<'a> {
     coeffs: Option<Coeffs>,
 }
 
+/// The merge's chunk buffers: the merged channels, the saturation bits (in 32-bit lanes, as
+/// wide as the f32 compares that set them: u8 flags cost a pack per channel and vector;
+/// narrowed once per pixel) and a LUT channel's gathered values. 9 KiB: a band of the
+/// two-pass merge keeps one on its stack; the fused pass lends one per band
+/// ([`MergeScratch::boxed`]), so a row does not zero 9 KiB each time.
+pub(crate) struct MergeScratch {
+    merged: [[f32; CHUNK]; 4],
+    flags: [u32; CHUNK],
+    lins: [[f32; CHUNK]; 4],
+}
+
+impl MergeScratch {
+    fn zeroed() -> MergeScratch {
+        MergeScratch {
+            merged: [[0.0; CHUNK]; 4],
+            flags: [0; CHUNK],
+            lins: [[0.0; CHUNK]; 4],
+        }
+    }
+
+    /// A scratch on the heap (made once, with the fused pass's row buffers).
+    pub(crate) fn boxed() -> Box<MergeScratch> {
+        Box::new(MergeScratch::zeroed())
+    }
+}
+
+impl std::fmt::Debug for MergeScratch {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("MergeScratch")
+    }
+}
+
 /// One row band: its first row and its rows of every output.
 struct Job<'a> {
     y0: usize,
@@ -255,11 +287,74 @@ impl HdrMerger {
             });
         }
         let isa = self.isa;
-        bands::run(&mut jobs, self.threads, |job| run_job_isa(isa, job, inputs));
+        bands::run(&mut jobs, self.threads, |job| {
+            run_job_isa(isa, job, inputs, &mut MergeScratch::zeroed())
+        });
         Ok(MergeReport {
             exposures: inputs.frames.len(),
             saturated_pixels: jobs.iter().map(|j| j.saturated).sum(),
         })
+    }
+}
+
+/// A frame's merge fused with RGBP -> LMSR, prepared once ([`HdrMerger::rows`]) and then run
+/// row by row into the caller's row buffers: the pipeline's fused pass merges a row, counts
+/// and renders it while it is in L1 (`crate::fused`). Each row gives the same bits as
+/// [`HdrMerger::merge_lmsr_without_y`] gives that row.
+pub(crate) struct MergeRows<'a> {
+    inputs: Inputs<'a>,
+    isa: Isa,
+}
+
+impl HdrMerger {
+    /// Prepares the fused merge of `window` (validated as [`HdrMerger::merge_lmsr`] does).
+    pub(crate) fn rows<'a>(
+        &self,
+        window: &'a ExposureWindow,
+        response: &'a Response,
+        transform: &ColorTransform,
+    ) -> Result<MergeRows<'a>, PipelineError> {
+        ColorTransform {
+            threads: 1,
+            ..*transform
+        }
+        .validate()?;
+        Ok(MergeRows {
+            inputs: prepare(window, response, Some(transform.coeffs()))?,
+            isa: self.isa,
+        })
+    }
+}
+
+impl MergeRows<'_> {
+    /// Exposures merged.
+    pub(crate) fn exposures(&self) -> usize {
+        self.inputs.frames.len()
+    }
+
+    /// Merges row `y` into `out` (L, M, S, R, each of the frame's width) and `mask`; returns
+    /// the row's saturated pixels.
+    // Not inlined: one call per row, and `tools/bench/callgrind.sh` attributes the fused
+    // pass's instructions to its parts by these functions.
+    #[inline(never)]
+    pub(crate) fn row(
+        &self,
+        y: usize,
+        out: [&mut [f32]; 4],
+        mask: &mut [u8],
+        scratch: &mut MergeScratch,
+    ) -> usize {
+        let w = self.inputs.width;
+        debug_assert!(out.iter().all(|o| o.len() == w) && mask.len() == w);
+        let mut job = Job {
+            y0: y,
+            out,
+            lum: None,
+            mask,
+            saturated: 0,
+        };
+        run_job_isa(self.isa, &mut job, &self.inputs, scratch);
+        job.saturated
     }
 }
 
@@ -332,17 +427,17 @@ fn check_plane_size(
 }
 
 /// Runs one band with the instruction set `isa` (checked supported by [`HdrMerger::with_isa`]).
-fn run_job_isa(isa: Isa, job: &mut Job<'_>, inp: &Inputs<'_>) {
+fn run_job_isa(isa: Isa, job: &mut Job<'_>, inp: &Inputs<'_>, s: &mut MergeScratch) {
     match isa {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: `with_isa` only stores an Isa that `is_supported` on this CPU.
-        Isa::Avx2 => unsafe { x86::run_job_avx2(job, inp) },
+        Isa::Avx2 => unsafe { x86::run_job_avx2(job, inp, s) },
         #[cfg(target_arch = "x86_64")]
         // SAFETY: as above.
-        Isa::Sse41 => unsafe { x86::run_job_sse41(job, inp) },
+        Isa::Sse41 => unsafe { x86::run_job_sse41(job, inp, s) },
         // Scalar is the reference: the same source compiled for the baseline target (on
         // aarch64 that already includes NEON, so `Neon` runs it too).
-        _ => run_job(job, inp),
+        _ => run_job(job, inp, s),
     }
 }
 
@@ -350,27 +445,29 @@ fn run_job_isa(isa: Isa, job: &mut Job<'_>, inp: &Inputs<'_>) {
 mod x86 {
     //! The same kernels compiled with wider vectors. No `mul_add` is written anywhere, and
     //! Rust never contracts `a * b + c` on its own, so every version gives the same bits.
-    use super::{run_job, Inputs, Job};
+    use super::{run_job, Inputs, Job, MergeScratch};
 
     #[target_feature(enable = "avx2")]
-    pub(super) unsafe fn run_job_avx2(job: &mut Job<'_>, inp: &Inputs<'_>) {
-        run_job(job, inp)
+    pub(super) unsafe fn run_job_avx2(job: &mut Job<'_>, inp: &Inputs<'_>, s: &mut MergeScratch) {
+        run_job(job, inp, s)
     }
 
     #[target_feature(enable = "sse4.1")]
-    pub(super) unsafe fn run_job_sse41(job: &mut Job<'_>, inp: &Inputs<'_>) {
-        run_job(job, inp)
+    pub(super) unsafe fn run_job_sse41(job: &mut Job<'_>, inp: &Inputs<'_>, s: &mut MergeScratch) {
+        run_job(job, inp, s)
     }
 }
 
 /// Merges one band, chunk by chunk.
 #[inline(always)]
-fn run_job(job: &mut Job<'_>, inp: &Inputs<'_>) {
+fn run_job(job: &mut Job<'_>, inp: &Inputs<'_>, scratch: &mut MergeScratch) {
     let w = inp.width;
     let rows = job.mask.len() / w;
-    let mut merged = [[0.0f32; CHUNK]; 4];
-    let mut flags = [0u8; CHUNK];
-    let mut lins = [[0.0f32; CHUNK]; 4];
+    let MergeScratch {
+        merged,
+        flags,
+        lins,
+    } = scratch;
     for r in 0..rows {
         let y = job.y0 + r;
         let mut x0 = 0;
@@ -379,10 +476,10 @@ fn run_job(job: &mut Job<'_>, inp: &Inputs<'_>) {
             let flags = &mut flags[..len];
             flags.fill(0);
             for (c, m) in merged.iter_mut().enumerate() {
-                merge_channel(c, inp, y, x0, &mut m[..len], flags, &mut lins);
+                merge_channel(c, inp, y, x0, &mut m[..len], flags, lins);
             }
             let o = r * w + x0;
-            let [m0, m1, m2, m3] = &merged;
+            let [m0, m1, m2, m3] = &*merged;
             let m = [&m0[..len], &m1[..len], &m2[..len], &m3[..len]];
             let out = job.out.each_mut().map(|p| &mut p[o..o + len]);
             match (&inp.coeffs, job.lum.as_deref_mut()) {
@@ -394,8 +491,13 @@ fn run_job(job: &mut Job<'_>, inp: &Inputs<'_>) {
                     }
                 }
             }
-            job.mask[o..o + len].copy_from_slice(flags);
-            job.saturated += flags.iter().map(|&f| usize::from(f != 0)).sum::<usize>();
+            let mut saturated = 0usize;
+            for (m, &f) in job.mask[o..o + len].iter_mut().zip(flags.iter()) {
+                // At most 15 (four bits): the truncating cast is exact.
+                *m = f as u8;
+                saturated += usize::from(f != 0);
+            }
+            job.saturated += saturated;
             x0 += len;
         }
     }
@@ -410,12 +512,12 @@ fn merge_channel(
     y: usize,
     x0: usize,
     out: &mut [f32],
-    flags: &mut [u8],
+    flags: &mut [u32],
     lins: &mut [[f32; CHUNK]; 4],
 ) {
     let k = Kernel {
         max_dn: inp.max_dn,
-        bit: 1u8 << c,
+        bit: 1u32 << c,
     };
     match inp.lins[c] {
         ChannelLin::Linear => k.channel::<false>(&[], c, inp, y, x0, out, flags, lins),
@@ -427,7 +529,7 @@ fn merge_channel(
 #[derive(Clone, Copy)]
 struct Kernel {
     max_dn: u16,
-    bit: u8,
+    bit: u32,
 }
 
 impl Kernel {
@@ -445,7 +547,7 @@ impl Kernel {
         y: usize,
         x0: usize,
         out: &mut [f32],
-        flags: &mut [u8],
+        flags: &mut [u32],
         lins: &mut [[f32; CHUNK]; 4],
     ) {
         let fr = &inp.frames[..];
@@ -506,21 +608,33 @@ impl Kernel {
         }
     }
 
-    /// Adds one sample to the sums: `num += lin(z) w(z)`, `den += w(z) te` (f32; `den` is 0
-    /// exactly when no sample was usable: every `w` was 0), and the largest clamped DN seen
-    /// (u16). Branch-free. `l` is `lin(z)` for a LUT channel; a linear channel uses `z` itself.
-    /// `te` is the frame's exposure x gain.
+    /// One sample's terms: `lin(z) w(z)`, `w(z) te` and the clamped DN `z` (all f32;
+    /// branch-free). `l` is `lin(z)` for a LUT channel; a linear channel uses `z` itself. `te`
+    /// is the frame's exposure x gain.
     #[inline(always)]
-    fn add<const LUT: bool>(self, zi: u16, l: f32, te: f32, acc: Acc) -> Acc {
+    fn sample<const LUT: bool>(self, zi: u16, l: f32, te: f32) -> Acc {
         let zc = zi.min(self.max_dn);
         let z = f32::from(zc);
         let a = f32::from(self.max_dn) - z;
         let w = if z < a { z } else { a };
         let lin = if LUT { l } else { z };
         Acc {
-            num: acc.num + lin * w,
-            den: acc.den + w * te,
-            zmax: acc.zmax.max(zc),
+            num: lin * w,
+            den: w * te,
+            zsum: z,
+        }
+    }
+
+    /// Adds one sample to the sums: `num += lin(z) w(z)`, `den += w(z) te` (`den` is 0
+    /// exactly when no sample was usable: every `w` was 0) and `zsum += z` (0 exactly when
+    /// every DN was 0: they are integers).
+    #[inline(always)]
+    fn add<const LUT: bool>(self, zi: u16, l: f32, te: f32, acc: Acc) -> Acc {
+        let s = self.sample::<LUT>(zi, l, te);
+        Acc {
+            num: acc.num + s.num,
+            den: acc.den + s.den,
+            zsum: acc.zsum + s.zsum,
         }
     }
 
@@ -528,24 +642,18 @@ impl Kernel {
     /// the bound there) and the flag bit: no usable sample (`den == 0`) but a non-zero DN,
     /// which must then have been saturated.
     #[inline(always)]
-    fn finish(self, acc: Acc) -> (f32, u8) {
+    fn finish(self, acc: Acc) -> (f32, u32) {
         // `den` is 0 exactly when every weight was 0, and then `num` is 0 too.
         let den = if acc.den > 0.0 { acc.den } else { 1.0 };
-        let flagged = (acc.den == 0.0) & (acc.zmax > 0);
-        (acc.num / den, u8::from(flagged) * self.bit)
+        let flagged = (acc.den == 0.0) & (acc.zsum > 0.0);
+        (acc.num / den, if flagged { self.bit } else { 0 })
     }
 
     /// Writes the saturation bound (`lin(max_dn) / (t g)` of the shortest saturated exposure,
     /// i.e. the largest `sat`) where `flags` has this channel's bit. Flagged pixels are rare
     /// (saturated in every exposure), so this is a scan plus a scalar loop over the few.
     #[inline(always)]
-    fn fix_saturated(self, rows: &[&[u16]], sat: &[f32], out: &mut [f32], flags: &[u8]) {
-        if !flags
-            .iter()
-            .fold(false, |any, &f| any | (f & self.bit != 0))
-        {
-            return;
-        }
+    fn fix_saturated(self, rows: &[&[u16]], sat: &[f32], out: &mut [f32], flags: &[u32]) {
         for (i, (o, &f)) in out.iter_mut().zip(flags).enumerate() {
             if f & self.bit != 0 {
                 *o = rows
@@ -566,26 +674,35 @@ impl Kernel {
         te: [f32; N],
         sat: [f32; N],
         out: &mut [f32],
-        flags: &mut [u8],
+        flags: &mut [u32],
     ) {
         let n = out.len();
         let rows = rows.map(|r| &r[..n]);
         let lins = lins.map(|l| &l[..n]);
         let flags = &mut flags[..n];
         let pixel = |i: usize| {
-            let mut acc = Acc::default();
-            for k in 0..N {
+            // The first sample starts the sums (no `0 + x`: LLVM must keep those adds, as
+            // `0 + -0` is `+0`; every term here is >= 0 but it cannot know).
+            let l = if LUT { lins[0][i] } else { 0.0 };
+            let mut acc = self.sample::<LUT>(rows[0][i], l, te[0]);
+            for k in 1..N {
                 let l = if LUT { lins[k][i] } else { 0.0 };
                 acc = self.add::<LUT>(rows[k][i], l, te[k], acc);
             }
             self.finish(acc)
         };
+        // Whether any pixel was flagged, OR-reduced in the same loop (a scan of the flags
+        // afterwards cost 3.6 instructions per pixel).
+        let mut any = 0u32;
         for i in 0..n {
             let (v, fl) = pixel(i);
             out[i] = v;
             flags[i] |= fl;
+            any |= fl;
         }
-        self.fix_saturated(&rows, &sat, out, flags);
+        if any != 0 {
+            self.fix_saturated(&rows, &sat, out, flags);
+        }
     }
 
     /// Any number of exposures: frame by frame into stack accumulators, the same operations
@@ -600,7 +717,7 @@ impl Kernel {
         y: usize,
         x0: usize,
         out: &mut [f32],
-        flags: &mut [u8],
+        flags: &mut [u32],
     ) {
         let n = out.len();
         let mut acc = [Acc::default(); CHUNK];
@@ -640,7 +757,7 @@ impl Kernel {
 struct Acc {
     num: f32,
     den: f32,
-    zmax: u16,
+    zsum: f32,
 }
 
 /// The slow reference of one channel of one pixel, in f64, straight from the definition:

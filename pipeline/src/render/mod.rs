@@ -370,6 +370,9 @@ pub struct Renderer {
     bufs: Vec<BandBuf>,
     /// Instruction set of the pixel passes.
     isa: Isa,
+    /// Whether the tone mapper holds an analysis of a frame (since `new` or `reset`): the
+    /// fused pass ([`Renderer::begin_rows`]) renders with the previous frame's.
+    analysed: bool,
 }
 
 impl Renderer {
@@ -451,6 +454,7 @@ impl Renderer {
                 .map(|_| BandBuf::new(width, sw, tone_scratch))
                 .collect(),
             isa: Isa::detect(),
+            analysed: false,
         })
     }
 
@@ -467,6 +471,7 @@ impl Renderer {
     /// Forgets the tone mapper's temporal state (scene cut, new clip).
     pub fn reset(&mut self) {
         self.tone.reset();
+        self.analysed = false;
     }
 
     /// The instruction set of the pixel passes.
@@ -713,6 +718,7 @@ impl Renderer {
             dt_s,
             threads,
         });
+        self.analysed = true;
 
         // Pass 2, per row: Algorithm 1 and kappa, the tone mapper's gains, f_t, the gamut
         // mapping, the mask, the encoder.
@@ -810,6 +816,200 @@ impl Renderer {
             report.kappa_mean = kappa_sum / report.visible_pixels as f64;
         }
         Ok(report)
+    }
+
+    /// Whether [`Renderer::begin_rows`] can run: the tone mapper holds an analysis and the
+    /// white balance needs no look at the frame.
+    pub(crate) fn rows_ready(&self) -> bool {
+        self.analysed && self.settings.white_balance.mode != WhiteBalance::GreyWorld
+    }
+
+    /// Prepares the fused pass (`crate::fused`): rows rendered one at a time as the merge
+    /// produces them, with the tone mapper's analysis of the previous frame, while each row's
+    /// tone samples are kept for [`Renderer::end_rows`] to analyse for the next frame. Returns
+    /// `None` when the pass cannot run: no analysis yet (a first frame, after `reset`), or a
+    /// grey-world white balance (its gains need the whole frame first). Bands of
+    /// `rows_per_band` rows; Y from L and M with `weights`.
+    pub(crate) fn begin_rows(
+        &mut self,
+        view: &View,
+        weights: PhotopicWeights,
+        rows_per_band: usize,
+    ) -> Result<
+        Option<(
+            RenderRows<'_>,
+            heapless::Vec<RowBand<'_>, { bands::MAX_BANDS }>,
+        )>,
+        PipelineError,
+    > {
+        let wb = self.settings.white_balance;
+        let gains = match wb.mode {
+            WhiteBalance::Reference => self.display.reference_gains(),
+            WhiteBalance::Fixed(e) => self
+                .display
+                .gains(e, wb.degree)
+                .unwrap_or(self.display.reference_gains()),
+            WhiteBalance::GreyWorld => return Ok(None),
+        };
+        if !self.analysed {
+            return Ok(None);
+        }
+        if !(weights.l.is_finite() && weights.m.is_finite()) {
+            return Err(PipelineError::value(
+                "photopic weights",
+                format!("({}, {}); expected finite numbers", weights.l, weights.m),
+            ));
+        }
+        let (w, h, step) = (self.width, self.height, self.step);
+        let sw = w.div_ceil(step);
+        let rows = rows_per_band.max(1);
+        if h.div_ceil(rows) > self.bufs.len() {
+            return Err(PipelineError::value(
+                "rows_per_band",
+                format!("{rows}: more bands than the renderer has row buffers"),
+            ));
+        }
+        let kernel = self.kernel(view, gains)?;
+        let frame = kernel::Frame::new(&kernel);
+        let fin = kernel::FinishK {
+            dim: self
+                .settings
+                .mesopic_compression
+                .factor(view.now.cones, self.settings.scaling.rho) as f32,
+            yw: self.display.luminance_row(),
+        };
+        let mut parts = heapless::Vec::new();
+        let mut rest: &mut [f32] = &mut self.samples;
+        for (i, buf) in self.bufs.iter_mut().enumerate().take(h.div_ceil(rows)) {
+            let (y0, y1) = ((i * rows).min(h), ((i + 1) * rows).min(h));
+            let (s0, s1) = (y0.div_ceil(step), y1.div_ceil(step));
+            let (mine, tail) = std::mem::take(&mut rest).split_at_mut((s1 - s0) * sw);
+            rest = tail;
+            // Cannot fail: at most `bufs.len()` <= MAX_BANDS bands.
+            let _ = parts.push(RowBand {
+                buf,
+                samples: mine,
+                first_sample_row: s0,
+                stats: ToneStats::default(),
+                acc: kernel::RowAcc::default(),
+                saturated: 0,
+            });
+        }
+        Ok(Some((
+            RenderRows {
+                kernel,
+                frame,
+                fin,
+                tone: &*self.tone,
+                encoder: &self.encoder,
+                isa: self.isa,
+                step,
+                sw,
+                yw: [weights.l, weights.m],
+            },
+            parts,
+        )))
+    }
+
+    /// Ends a fused pass: analyses the tone samples its rows kept (`stats` merged over its
+    /// bands) for the next frame. `dt_s` as in [`Renderer::render`].
+    pub(crate) fn end_rows(&mut self, stats: ToneStats, dt_s: Option<f64>) {
+        self.tone.analyse(&ToneInput {
+            width: self.width,
+            height: self.height,
+            samples: &self.samples,
+            step: self.step,
+            stats,
+            dt_s,
+            threads: self.settings.threads,
+        });
+        self.analysed = true;
+    }
+}
+
+/// One frame of the fused pass, from [`Renderer::begin_rows`]: every per-frame constant, and
+/// the tone mapper holding the previous frame's analysis.
+pub(crate) struct RenderRows<'a> {
+    kernel: Kernel,
+    frame: kernel::Frame,
+    fin: kernel::FinishK,
+    tone: &'a dyn ToneMap,
+    encoder: &'a Encoder,
+    isa: Isa,
+    step: usize,
+    sw: usize,
+    yw: [f32; 2],
+}
+
+/// One band's share of a fused pass: the renderer's row buffers of the band, its rows of the
+/// tone samples, and what its rows counted.
+pub(crate) struct RowBand<'a> {
+    buf: &'a mut BandBuf,
+    samples: &'a mut [f32],
+    first_sample_row: usize,
+    /// The tone statistics of the band's samples.
+    pub(crate) stats: ToneStats,
+    /// Visible pixels and their kappa sum.
+    pub(crate) acc: kernel::RowAcc,
+    /// Saturated pixels (rendered white).
+    pub(crate) saturated: u64,
+}
+
+impl RenderRows<'_> {
+    /// Renders row `yy` (its L, M, S, R and mask rows) into `out` (the row's `3 width` RGB8
+    /// bytes): pass 2 of [`Renderer::render_with`] for one row, the same bits; on the tone
+    /// mapper's sample rows, also keeps every `step`-th log luminance (pass 1's samples, the
+    /// same numbers: the same kernel computes both) and their statistics.
+    // Not inlined: one call per row, and `tools/bench/callgrind.sh` attributes the fused
+    // pass's instructions to its parts by these functions.
+    #[inline(never)]
+    pub(crate) fn row(
+        &self,
+        band: &mut RowBand<'_>,
+        yy: usize,
+        lmsr: [&[f32]; 4],
+        mask: &[u8],
+        out: &mut [u8],
+    ) {
+        let isa = self.isa;
+        let buf = &mut *band.buf;
+        let [l, m, s, r] = lmsr;
+        let inp = kernel::RowIn {
+            lmsry: [l, m, s, r, &[]],
+            mask,
+            yw: Some(self.yw),
+        };
+        let [r0, r1, r2] = &mut buf.rgb;
+        let acc = kernel::full_row(
+            isa,
+            &self.kernel,
+            &self.frame,
+            inp,
+            &mut kernel::RowOut {
+                rgb: [r0, r1, r2],
+                lum: &mut buf.lum,
+                log: &mut buf.log,
+                post: &mut buf.post,
+            },
+        );
+        band.acc.visible += acc.visible;
+        band.acc.kappa_sum += acc.kappa_sum;
+        if yy % self.step == 0 {
+            let k = yy / self.step - band.first_sample_row;
+            let dst = &mut band.samples[k * self.sw..(k + 1) * self.sw];
+            kernel::gather_every(isa, &buf.log, self.step, dst);
+            kernel::row_stats(isa, dst, &mut band.stats);
+        }
+        self.tone
+            .gains_row(isa, yy, &buf.lum, &buf.log, &mut buf.tone, &mut buf.gains);
+        let fin_in = kernel::FinishIn {
+            gains: &buf.gains,
+            post: &buf.post,
+            rgb: [&buf.rgb[0], &buf.rgb[1], &buf.rgb[2]],
+            mask,
+        };
+        band.saturated +=
+            kernel::finish_rgb8(isa, &self.fin, fin_in, self.encoder, &mut buf.lin, out);
     }
 }
 

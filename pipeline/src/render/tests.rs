@@ -1022,3 +1022,138 @@ fn luminance_from_lm_renders_what_the_y_plane_does() {
         )
         .is_err());
 }
+
+/// Drives a fused pass by hand over the planes: every row of every band, in order.
+fn fused_rows(
+    r: &mut Renderer,
+    lmsr: &Rgbp<f32>,
+    mask: &Plane<u8>,
+    view: &View,
+    rows_per_band: usize,
+    out: &mut [u8],
+) -> (kernel::RowAcc, ToneStats) {
+    let (w, h) = (lmsr.width(), lmsr.height());
+    let weights = crate::color::PhotopicWeights::default();
+    let (rows, mut parts) = r
+        .begin_rows(view, weights, rows_per_band)
+        .unwrap()
+        .expect("the renderer has analysed a frame");
+    assert_eq!(parts.len(), h.div_ceil(rows_per_band));
+    for yy in 0..h {
+        let band = &mut parts[yy / rows_per_band];
+        let px = yy * w..(yy + 1) * w;
+        let planes = std::array::from_fn(|c| &lmsr.planes[c].data()[px.clone()]);
+        rows.row(
+            band,
+            yy,
+            planes,
+            &mask.data()[px.clone()],
+            &mut out[3 * yy * w..3 * (yy + 1) * w],
+        );
+    }
+    let mut acc = kernel::RowAcc::default();
+    let mut stats = ToneStats::default();
+    for p in &parts {
+        acc.visible += p.acc.visible;
+        acc.kappa_sum += p.acc.kappa_sum;
+        stats.merge(&p.stats);
+    }
+    drop(parts);
+    drop(rows);
+    (acc, stats)
+}
+
+#[test]
+fn the_fused_rows_render_the_two_pass_bytes_and_keep_pass_one_samples() {
+    // With the same analysis (the two-pass render of the same frame and view just before),
+    // the fused rows give the two-pass frame bit for bit, and the samples they keep for the
+    // next analysis are pass 1's. Odd sizes and band heights, so bands and sample rows do not
+    // line up with anything; every ISA; adapting (two renderings) and adapted.
+    let (w, h) = (203, 61);
+    let (lmsr, _, mask) = evening(w, h);
+    let weights = crate::color::PhotopicWeights::default();
+    for isa in Isa::all_supported() {
+        for view in [adapting_view(), View::adapted(adapting_view().goal)] {
+            // 4 threads: the renderer has row buffers for 16 bands of 4 rows.
+            for rows_per_band in [4, 8, 61] {
+                let settings = RenderSettings {
+                    threads: 4,
+                    ..RenderSettings::default()
+                };
+                let mut r = Renderer::new(w, h, DisplayParams::default(), settings).unwrap();
+                r.set_isa(isa).unwrap();
+                assert!(!r.rows_ready(), "no analysis before the first frame");
+                let mut want = vec![0u8; 3 * w * h];
+                let rep = r
+                    .render_with(
+                        &lmsr,
+                        Luminance::FromLm(weights),
+                        &mask,
+                        &view,
+                        None,
+                        Output::Rgb8(&mut want),
+                    )
+                    .unwrap();
+                let pass1 = r.samples.clone();
+                assert!(r.rows_ready());
+                let mut got = vec![0u8; 3 * w * h];
+                r.samples.iter_mut().for_each(|v| *v = f32::NAN);
+                let (acc, _) = fused_rows(&mut r, &lmsr, &mask, &view, rows_per_band, &mut got);
+                assert!(got == want, "{isa} {rows_per_band}: frames differ");
+                assert_eq!(acc.visible, rep.visible_pixels, "{isa}");
+                assert!(
+                    (acc.kappa_sum / acc.visible as f64 - rep.kappa_mean).abs() < 1e-9,
+                    "{isa}"
+                );
+                let same = pass1
+                    .iter()
+                    .zip(&r.samples)
+                    .all(|(a, b)| a.to_bits() == b.to_bits());
+                assert!(same, "{isa} {rows_per_band}: samples differ from pass 1's");
+            }
+        }
+    }
+    // More bands than row buffers is an error; no fused pass before an analysis, nor ever
+    // with grey world (its gains need the whole frame).
+    let mut r = Renderer::new(w, h, DisplayParams::default(), RenderSettings::default()).unwrap();
+    let mut out = vec![0u8; 3 * w * h];
+    let view = adapting_view();
+    r.render_with(
+        &lmsr,
+        Luminance::FromLm(weights),
+        &mask,
+        &view,
+        None,
+        Output::Rgb8(&mut out),
+    )
+    .unwrap();
+    assert!(r.begin_rows(&view, weights, 8).is_err());
+    let mut r = Renderer::new(w, h, DisplayParams::default(), RenderSettings::default()).unwrap();
+    assert!(r
+        .begin_rows(&adapting_view(), weights, 8)
+        .unwrap()
+        .is_none());
+    let grey = RenderSettings {
+        white_balance: WhiteBalanceParams {
+            mode: WhiteBalance::GreyWorld,
+            degree: 1.0,
+        },
+        ..RenderSettings::default()
+    };
+    let mut r = Renderer::new(w, h, DisplayParams::default(), grey).unwrap();
+    let mut out = vec![0u8; 3 * w * h];
+    r.render_with(
+        &lmsr,
+        Luminance::FromLm(weights),
+        &mask,
+        &adapting_view(),
+        None,
+        Output::Rgb8(&mut out),
+    )
+    .unwrap();
+    assert!(!r.rows_ready());
+    assert!(r
+        .begin_rows(&adapting_view(), weights, 8)
+        .unwrap()
+        .is_none());
+}

@@ -54,13 +54,21 @@ const MIN_BRACKET_STEP: f64 = 1.05;
 /// more than a million frames is a typo.
 const MAX_FRAMES: usize = 1_000_000;
 
-/// Stage names, in path order, as they appear in the text table and the JSON `stages`.
-const STAGES: [&str; 5] = [
+/// Stages timed.
+const NS: usize = 7;
+
+/// Stage names, in path order, as they appear in the text table and the JSON `stages`. A
+/// fused frame (the default after the first) runs `fused` and `analysis` instead of
+/// `merge_lmsr`, `statistics` and `render`; `--two-pass` runs the latter on every frame. The
+/// table leaves out the stages no timed frame ran.
+const STAGES: [&str; NS] = [
     "demosaic",
     "merge_lmsr",
     "statistics",
     "adaptation",
     "render",
+    "fused",
+    "analysis",
 ];
 
 /// Arguments of `mesopic bench`.
@@ -72,7 +80,10 @@ const STAGES: [&str; 5] = [
     Stages: demosaic (of the incoming exposure, with the denoiser, pushed into the window), \
     merge_lmsr (HDR merge of the bracket fused with RGBP -> LMSR and Y), statistics (the goal \
     histograms), adaptation (the viewer's step), render (both renderings, tone mapping, kappa, \
-    RGB8).")]
+    RGB8); by default every frame after the first runs merge, statistics and render as one \
+    row pass, fused (the goal and the tone mapping analysis from the previous frame), then \
+    analysis (the goal and the tone mapper's analysis for the next frame); --two-pass times \
+    the stages one by one.")]
 pub struct BenchArgs {
     /// Frame size in photosites (multiples of 4).
     #[arg(long, default_value = "1320x736", value_name = "WxH")]
@@ -109,6 +120,10 @@ pub struct BenchArgs {
     /// One JSON object on stdout (cli.md's contract) instead of the table.
     #[arg(long)]
     pub json: bool,
+    /// Run every frame in the two-pass order (merge, statistics, render each over the whole
+    /// frame, each frame analysed before it is rendered) instead of the fused row pass.
+    #[arg(long)]
+    pub two_pass: bool,
 }
 
 /// The generated frames: one raw frame per bracket entry, filmed before any timing.
@@ -122,7 +137,7 @@ struct Frames {
 #[derive(Debug, Clone)]
 struct RunResult {
     /// Microseconds per timed frame, per stage (in [`STAGES`] order).
-    stages: [Vec<f64>; 5],
+    stages: [Vec<f64>; NS],
     /// Microseconds per timed frame around `Pipeline::process`.
     total: Vec<f64>,
     /// Per frame, the total minus the stages: argument checks and, with a pool, the
@@ -344,6 +359,7 @@ struct RunSpec {
     start: StartState,
     warm_up: usize,
     frames: usize,
+    two_pass: bool,
 }
 
 /// Builds a pipeline for `frames` and times `spec.frames` frames after the warm-up.
@@ -364,6 +380,7 @@ fn run_once(
         },
         measure_stages: true,
         isa: Some(spec.isa),
+        fused: !spec.two_pass,
         ..PipelineSettings::default()
     };
     settings.demosaic.denoise = spec.denoise;
@@ -388,7 +405,7 @@ fn run_once(
     // allocates with several threads (pipeline/src/pipeline.rs), as a live loop would run.
     p.install(|p| -> Result<RunResult, CmdError> {
         let mut out = vec![0u8; 3 * w * h];
-        let mut stages: [Vec<f64>; 5] = std::array::from_fn(|_| Vec::with_capacity(spec.frames));
+        let mut stages: [Vec<f64>; NS] = std::array::from_fn(|_| Vec::with_capacity(spec.frames));
         let mut total = Vec::with_capacity(spec.frames);
         let mut main_cpu = Vec::with_capacity(spec.frames);
         let mut unattributed = Vec::with_capacity(spec.frames);
@@ -432,12 +449,21 @@ fn run_once(
                 t.stats_us,
                 t.adapt_us,
                 t.render_us,
+                t.fused_us,
+                t.analysis_us,
             ]) {
                 s.push(v);
             }
             total.push(us);
-            unattributed
-                .push(us - (t.demosaic_us + t.merge_us + t.stats_us + t.adapt_us + t.render_us));
+            unattributed.push(
+                us - (t.demosaic_us
+                    + t.merge_us
+                    + t.stats_us
+                    + t.adapt_us
+                    + t.render_us
+                    + t.fused_us
+                    + t.analysis_us),
+            );
             if rep.state != rep.goal {
                 both += 1;
             }
@@ -463,7 +489,7 @@ fn run_once(
 }
 
 /// Summaries of one run: per stage, and the total.
-fn summaries(r: &RunResult) -> ([Summary; 5], Summary) {
+fn summaries(r: &RunResult) -> ([Summary; NS], Summary) {
     (
         std::array::from_fn(|i| Summary::of(&r.stages[i])),
         Summary::of(&r.total),
@@ -471,7 +497,7 @@ fn summaries(r: &RunResult) -> ([Summary; 5], Summary) {
 }
 
 /// The stage -> summary JSON object of a run.
-fn stages_json(s: &[Summary; 5]) -> Value {
+fn stages_json(s: &[Summary; NS]) -> Value {
     let mut m = Map::new();
     for (name, v) in STAGES.iter().zip(s) {
         m.insert(name.to_string(), v.json());
@@ -541,6 +567,7 @@ pub fn run(args: &BenchArgs) -> Result<(), CmdError> {
         start,
         warm_up: args.warm_up,
         frames: args.frames,
+        two_pass: args.two_pass,
     };
     let main = run_once(&frames, &cal, &spec)?;
     let scalar = if args.compare_scalar {
@@ -562,8 +589,9 @@ pub fn run(args: &BenchArgs) -> Result<(), CmdError> {
     let per_frame = main.allocations as f64 / args.frames as f64;
     let speedups = scalar.as_ref().map(|sc| {
         let (sst, stot) = summaries(sc);
+        // NaN (JSON null) for a stage neither run timed.
         let ratio = |a: &Summary, b: &Summary| a.median_ms / b.median_ms;
-        let per: [f64; 5] = std::array::from_fn(|i| ratio(&sst[i], &st[i]));
+        let per: [f64; NS] = std::array::from_fn(|i| ratio(&sst[i], &st[i]));
         (sst, stot, per, ratio(&stot, &tot))
     });
     let isa_names = main.isa.map(Isa::name);
@@ -652,6 +680,9 @@ pub fn run(args: &BenchArgs) -> Result<(), CmdError> {
         }
     };
     for (i, name) in STAGES.iter().enumerate() {
+        if main.stages[i].iter().all(|&v| v == 0.0) {
+            continue;
+        }
         row(
             name,
             &st[i],
