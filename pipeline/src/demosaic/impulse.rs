@@ -88,29 +88,39 @@ impl ImpulseRows {
 /// Lanes per block (16 u16: one AVX2 register, two SSE/NEON registers).
 const L: usize = 16;
 
-/// Where `sel` is set: `out = clamp(min(v, white), lo, hi) - black` (saturating), with `lo`
-/// and `hi` the minimum and maximum of the (white-capped) neighbour rows `nb`, all in one pass.
+/// Where `sel` is set: `out = min(clamp(v, lo, hi), white) - black` (saturating), with `lo`
+/// and `hi` the minimum and maximum of the neighbour rows `nb`, all in one pass.
+///
+/// The same value as the reference, which caps every sample at white before the clamp: min
+/// distributes over max, so `clamp(min(v, W), min(lo, W), min(hi, W)) = min(clamp(v, lo, hi), W)`
+/// and one cap per output replaces one per neighbour.
+///
+/// `K` neighbour rows, each of the full length (a compile-time count keeps the row pointers in
+/// registers and lets the optimiser drop every bounds check of the block loop).
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
-fn clamp_set_body(out: &mut [u16], v: &[u16], nb: &[&[u16]], sel: &[u16], white: u16, black: u16) {
+fn clamp_set_body<const K: usize>(
+    out: &mut [u16],
+    v: &[u16],
+    nb: &[&[u16]],
+    sel: &[u16],
+    white: u16,
+    black: u16,
+) {
     let w = out.len();
-    let k = nb.len().min(MAX_NEIGHBOURS);
-    let nb: [&[u16]; MAX_NEIGHBOURS] =
-        std::array::from_fn(|i| if i < k { &nb[i][..w] } else { &[][..] });
+    let nb: [&[u16]; K] = std::array::from_fn(|i| &nb[i][..w]);
     let (v, sel) = (&v[..w], &sel[..w]);
     let one = |lo: u16, hi: u16, v: u16, s: u16, o: u16| {
-        let c = v.min(white).max(lo).min(hi).saturating_sub(black);
+        let c = v.max(lo).min(hi).min(white).saturating_sub(black);
         (c & s) | (o & !s)
     };
     let mut x = 0;
     while x + L <= w {
         let (mut lo, mut hi) = ([u16::MAX; L], [0u16; L]);
-        for row in nb.iter().take(k) {
+        for row in &nb {
             let r: &[u16; L] = row[x..x + L].try_into().unwrap();
             for i in 0..L {
-                let s = r[i].min(white);
-                lo[i] = lo[i].min(s);
-                hi[i] = hi[i].max(s);
+                lo[i] = lo[i].min(r[i]);
+                hi[i] = hi[i].max(r[i]);
             }
         }
         let vv: &[u16; L] = v[x..x + L].try_into().unwrap();
@@ -123,17 +133,23 @@ fn clamp_set_body(out: &mut [u16], v: &[u16], nb: &[&[u16]], sel: &[u16], white:
     }
     for x in x..w {
         let (mut lo, mut hi) = (u16::MAX, 0u16);
-        for row in nb.iter().take(k) {
-            lo = lo.min(row[x].min(white));
-            hi = hi.max(row[x].min(white));
+        for row in &nb {
+            lo = lo.min(row[x]);
+            hi = hi.max(row[x]);
         }
         out[x] = one(lo, hi, v[x], sel[x], out[x]);
     }
 }
 
 multiversion! {
+    /// `nb` holds 4, 8 or 12 rows (callers pad with repeats, which leave a minimum and a
+    /// maximum unchanged), so three copies of the body cover every neighbour set.
     fn clamp_set(out: &mut [u16], v: &[u16], nb: &[&[u16]], sel: &[u16], white: u16, black: u16) {
-        clamp_set_body(out, v, nb, sel, white, black)
+        match nb.len() {
+            4 => clamp_set_body::<4>(out, v, nb, sel, white, black),
+            8 => clamp_set_body::<8>(out, v, nb, sel, white, black),
+            _ => clamp_set_body::<MAX_NEIGHBOURS>(out, v, nb, sel, white, black),
+        }
     }
 }
 
@@ -173,27 +189,39 @@ pub fn impulse_rows(
             black_row(isa, orow, m.row(y), white, black);
             continue;
         }
-        if y < r || y + r >= h || w <= 2 * r {
+        if w <= 2 * r {
             for (x, o) in orow.iter_mut().enumerate() {
                 *o = impulse_pixel(m, layout, filter, x, y);
             }
             continue;
         }
+        // Inside the column span every horizontal offset stays in the image; rows above or
+        // below it are left out, as the reference leaves them out, so the top and bottom rows
+        // run the vector kernel too.
         let span = r..w - r;
+        let v = &m.row(y)[span.clone()];
         for (offs, sel) in &table.sets[y % table.n] {
             let mut nb: [&[u16]; MAX_NEIGHBOURS] = [&[]; MAX_NEIGHBOURS];
-            for (slot, &(dx, dy)) in nb.iter_mut().zip(offs) {
-                let sy = (y as isize + dy as isize) as usize;
-                let x0 = (span.start as isize + dx as isize) as usize;
-                *slot = &m.row(sy)[x0..x0 + span.len()];
+            let mut k = 0;
+            for &(dx, dy) in offs {
+                let sy = y as isize + dy as isize;
+                if (0..h as isize).contains(&sy) && k < MAX_NEIGHBOURS {
+                    let x0 = (span.start as isize + dx as isize) as usize;
+                    nb[k] = &m.row(sy as usize)[x0..x0 + span.len()];
+                    k += 1;
+                }
             }
-            let k = offs.len().min(MAX_NEIGHBOURS);
-            let (o, v, s) = (
-                &mut orow[span.clone()],
-                &m.row(y)[span.clone()],
-                &sel[span.clone()],
-            );
-            clamp_set(isa, o, v, &nb[..k], s, white, black);
+            // No neighbour in the image: the sample is kept, which clamping to itself does.
+            if k == 0 {
+                nb[0] = v;
+                k = 1;
+            }
+            // Pad to a multiple of 4 with repeats of the first row (min and max unchanged).
+            let padded = k.div_ceil(4) * 4;
+            let first = nb[0];
+            nb[k..padded].fill(first);
+            let (o, s) = (&mut orow[span.clone()], &sel[span.clone()]);
+            clamp_set(isa, o, v, &nb[..padded], s, white, black);
         }
         for x in (0..r).chain(w - r..w) {
             orow[x] = impulse_pixel(m, layout, filter, x, y);

@@ -1,6 +1,6 @@
 //! Normalised convolution, the paper's `b(m_s(I))`: `sum(k * masked) / sum(k * mask)` with the
-//! separable integer tent of the class (see [`Layout`]), on u16 samples with u32 sums and a
-//! fixed-point reciprocal, so the result is the same on every CPU.
+//! separable integer tent of the class (see [`Layout`]), on u16 samples with integer sums and an
+//! f32 reciprocal ([`normalise_f32`]), so the result is the same on every CPU.
 //!
 //! At the image border the same formula runs with clamped coordinates (never reading outside
 //! the plane); where a clamped window holds no sample of the class, the nearest sample is used.
@@ -9,9 +9,14 @@
 //! clamped windows only change the normalisation sum, which is precomputed per column for the
 //! top and bottom rows and per tile phase inside ([`ClassRows`]). [`Isa::Scalar`] runs the
 //! per-pixel reference [`normconv_pixel`].
+//!
+//! Where no horizontal sum can pass 65535 (12-bit data: always), the horizontal pass adds in
+//! u16 lanes, with AVX2 intrinsics on x86_64 ([`narrow_sums`]); the vertical kernels are
+//! compiled per count of live window rows, so their loops carry no bounds checks. Both give
+//! the same bits as the u32 arithmetic of the reference.
 
-use super::layout::{normalise_f32, recip_of, Layout, Tent};
-use super::ratio::ratio_pixel;
+use super::layout::{normalise_f32, normalise_i32, recip_of, Layout, Tent};
+use super::ratio::{ratio_i32, ratio_pixel};
 use super::simd::multiversion;
 use crate::cfa::{CfaTile, Channel};
 use crate::isa::Isa;
@@ -214,25 +219,59 @@ impl ClassRows {
 const L: usize = 16;
 
 /// One pass: `out[x] = sum_d (R + 1 - |d|) * m[clamp(x + d - R)]` with `m = src & mask`.
+///
+/// With `NARROW` the interior blocks add in u16 lanes (twice the lanes of u32 per instruction,
+/// no widening per tap) and widen once at the store. The caller selects it only where no sum
+/// can pass 65535 (see [`narrow_sums`]): then the u16 sum is the exact sum and the output the
+/// same bits as the u32 path.
 #[inline(always)]
-fn hsum_fixed<const R: usize>(src: &[u16], mask: &[u16], out: &mut [u32]) {
+fn hsum_fixed<const R: usize, const NARROW: bool>(src: &[u16], mask: &[u16], out: &mut [u32]) {
     let w = src.len();
+    // Slices of one known length, so the block loops below carry no bounds checks.
+    let (mask, out) = (&mask[..w], &mut out[..w]);
     let n = w - 2 * R;
     let mut x = 0;
+    // Blocks of 2L u16 lanes (fewer instructions than blocks of L in measurement). LLVM computes
+    // them in 128-bit registers, native on SSE4.1 and NEON; AVX2 runs `x86::hsum16_blocks`.
+    while NARROW && x + 2 * L <= n {
+        let (s, m) = (&src[x..x + 2 * L + 2 * R], &mask[x..x + 2 * L + 2 * R]);
+        let o: &mut [u32; 2 * L] = (&mut out[R + x..R + x + 2 * L]).try_into().unwrap();
+        let mut acc = [0u16; 2 * L];
+        for d in 0..=2 * R {
+            let k = (R + 1 - d.abs_diff(R)) as u16;
+            let sv: &[u16; 2 * L] = s[d..d + 2 * L].try_into().unwrap();
+            let mv: &[u16; 2 * L] = m[d..d + 2 * L].try_into().unwrap();
+            for i in 0..2 * L {
+                acc[i] = acc[i].wrapping_add(k.wrapping_mul(sv[i] & mv[i]));
+            }
+        }
+        for i in 0..2 * L {
+            o[i] = acc[i] as u32;
+        }
+        x += 2 * L;
+    }
     while x + L <= n {
+        let (s, m) = (&src[x..x + L + 2 * R], &mask[x..x + L + 2 * R]);
+        let o: &mut [u32; L] = (&mut out[R + x..R + x + L]).try_into().unwrap();
         let mut acc = [0u32; L];
         for d in 0..=2 * R {
             let k = (R + 1 - d.abs_diff(R)) as u32;
-            let sv: &[u16; L] = src[x + d..x + d + L].try_into().unwrap();
-            let mv: &[u16; L] = mask[x + d..x + d + L].try_into().unwrap();
+            let sv: &[u16; L] = s[d..d + L].try_into().unwrap();
+            let mv: &[u16; L] = m[d..d + L].try_into().unwrap();
             for i in 0..L {
                 acc[i] += k * (sv[i] & mv[i]) as u32;
             }
         }
-        out[R + x..R + x + L].copy_from_slice(&acc);
+        *o = acc;
         x += L;
     }
-    // The rest of the interior, then the clamped border columns.
+    hsum_tail::<R>(src, mask, out, x);
+}
+
+/// The outputs `R + x..w - R` (the interior past the blocks), then the clamped border columns.
+#[inline(always)]
+fn hsum_tail<const R: usize>(src: &[u16], mask: &[u16], out: &mut [u32], x: usize) {
+    let w = src.len();
     for xo in (R + x..w - R).chain(0..R).chain(w - R..w) {
         let mut a = 0u32;
         for d in 0..=2 * R {
@@ -244,15 +283,23 @@ fn hsum_fixed<const R: usize>(src: &[u16], mask: &[u16], out: &mut [u32]) {
     }
 }
 
+/// Whether horizontal tent sums of reach `r` over samples of at most `max` always fit in u16:
+/// a sum is at most `max` times the whole kernel's weight `(r + 1)^2`. True for 12-bit data at
+/// every reach the fast kernels run (4095 x 16 = 65520), and for 14-bit data at reach 1.
+fn narrow_sums(r: usize, max: u16) -> bool {
+    max as usize * (r + 1) * (r + 1) <= u16::MAX as usize
+}
+
 /// The most rows a vertical window holds (reach 3).
 const MAX_WINDOW: usize = 2 * MAX_FAST_REACH + 1;
 
-/// One pass over the row: the vertical tent as `sum k * row` over the window's live rows
+/// One pass over the row: the vertical tent as `sum k * row` over the window's `N` live rows
 /// (rows holding no site of the class are all zero and left out: for R and B of the sparse
 /// tile, half of them), normalised by `recip`, with the class's own samples kept where
-/// `mask & keep_all` is set.
+/// `mask & keep_all` is set. `N` is a compile-time count for the reasons of [`restore_body`].
 #[inline(always)]
-fn vfinish_body<const KEEP: bool>(
+#[allow(clippy::too_many_arguments)]
+fn vfinish_body<const KEEP: bool, const N: usize>(
     rows: &[&[u32]],
     weights: &[u32],
     recip: &[f32],
@@ -262,45 +309,27 @@ fn vfinish_body<const KEEP: bool>(
     out: &mut [u16],
 ) {
     let w = out.len();
-    let live = rows.len().min(weights.len()).min(MAX_WINDOW);
-    let rows: [&[u32]; MAX_WINDOW] =
-        std::array::from_fn(|i| if i < live { &rows[i][..w] } else { &[][..] });
+    let rows: [&[u32]; N] = std::array::from_fn(|i| &rows[i][..w]);
+    let k: [u32; N] = std::array::from_fn(|i| weights[i]);
     let (recip, mask, own) = (&recip[..w], &mask[..w], &own[..w]);
-    let mut x = 0;
-    while x + L <= w {
-        let mut acc = [0u32; L];
-        for (row, &k) in rows.iter().zip(weights).take(live) {
-            let rv: &[u32; L] = row[x..x + L].try_into().unwrap();
-            for i in 0..L {
-                acc[i] += k * rv[i];
-            }
-        }
-        let rc: &[f32; L] = recip[x..x + L].try_into().unwrap();
-        let mk: &[u16; L] = mask[x..x + L].try_into().unwrap();
-        let ow: &[u16; L] = own[x..x + L].try_into().unwrap();
-        let o: &mut [u16; L] = (&mut out[x..x + L]).try_into().unwrap();
-        for i in 0..L {
-            let q = normalise_f32(acc[i], rc[i]);
-            o[i] = if KEEP {
-                let k = mk[i] & keep_all;
-                (q & !k) | (ow[i] & k)
-            } else {
-                q
-            };
-        }
-        x += L;
-    }
-    for x in x..w {
-        let a: u32 = rows
-            .iter()
-            .zip(weights)
-            .take(live)
-            .map(|(row, &k)| k * row[x])
-            .sum();
-        let k = mask[x] & keep_all;
-        out[x] = (normalise_f32(a, recip[x]) & !k) | (own[x] & k);
+    // A plain per-pixel loop: with `N` fixed it is a pure map over contiguous lanes, which the
+    // loop vectoriser handles (in 16-lane blocks it vectorised across blocks with gathers).
+    #[allow(clippy::needless_range_loop)]
+    for x in 0..w {
+        let a: u32 = rows.iter().zip(&k).map(|(row, &k)| k * row[x]).sum();
+        let q = normalise_f32(a, recip[x]);
+        out[x] = if KEEP {
+            let m = mask[x] & keep_all;
+            (q & !m) | (own[x] & m)
+        } else {
+            q
+        };
     }
 }
+
+/// The window counts the row kernels are compiled for: `0..=MAX_WINDOW` (the `match` arms of
+/// [`vfinish`] and [`restore_row`] list them).
+const _: () = assert!(MAX_WINDOW == 7);
 
 multiversion! {
     fn vfinish(
@@ -312,30 +341,125 @@ multiversion! {
         own: &[u16],
         out: &mut [u16],
     ) {
+        let n = rows.len().min(weights.len());
+        macro_rules! by_count {
+            ($keep:literal, $($n:literal)*) => {
+                match n {
+                    $($n => vfinish_body::<$keep, $n>(rows, weights, recip, mask, keep_all, own, out),)*
+                    _ => unreachable!("a window of more than {MAX_WINDOW} rows"),
+                }
+            };
+        }
         if keep_all != 0 {
-            vfinish_body::<true>(rows, weights, recip, mask, keep_all, own, out)
+            by_count!(true, 0 1 2 3 4 5 6 7)
         } else {
-            vfinish_body::<false>(rows, weights, recip, mask, keep_all, own, out)
+            by_count!(false, 0 1 2 3 4 5 6 7)
         }
     }
 }
 
 multiversion! {
-    fn hsum_r1(src: &[u16], mask: &[u16], out: &mut [u32]) { hsum_fixed::<1>(src, mask, out) }
+    fn hsum_r1(src: &[u16], mask: &[u16], out: &mut [u32]) { hsum_fixed::<1, false>(src, mask, out) }
 }
 multiversion! {
-    fn hsum_r2(src: &[u16], mask: &[u16], out: &mut [u32]) { hsum_fixed::<2>(src, mask, out) }
+    fn hsum_r2(src: &[u16], mask: &[u16], out: &mut [u32]) { hsum_fixed::<2, false>(src, mask, out) }
 }
 multiversion! {
-    fn hsum_r3(src: &[u16], mask: &[u16], out: &mut [u32]) { hsum_fixed::<3>(src, mask, out) }
+    fn hsum_r3(src: &[u16], mask: &[u16], out: &mut [u32]) { hsum_fixed::<3, false>(src, mask, out) }
+}
+multiversion! {
+    fn hsum16_r1(src: &[u16], mask: &[u16], out: &mut [u32]) { hsum_fixed::<1, true>(src, mask, out) }
+}
+multiversion! {
+    fn hsum16_r2(src: &[u16], mask: &[u16], out: &mut [u32]) { hsum_fixed::<2, true>(src, mask, out) }
+}
+multiversion! {
+    fn hsum16_r3(src: &[u16], mask: &[u16], out: &mut [u32]) { hsum_fixed::<3, true>(src, mask, out) }
 }
 
-/// The horizontal tent pass for reach `r` (1..=3).
-fn hsum(isa: Isa, r: usize, src: &[u16], mask: &[u16], out: &mut [u32]) {
-    match r {
-        1 => hsum_r1(isa, src, mask, out),
-        2 => hsum_r2(isa, src, mask, out),
-        _ => hsum_r3(isa, src, mask, out),
+/// The u16 horizontal sums with AVX2 intrinsics: LLVM vectorises the portable body (above) in
+/// 128-bit halves, because of the widening store; a whole 256-bit register of u16 per tap and
+/// one widening per block take about half the instructions.
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use super::L;
+    use std::arch::x86_64::*;
+
+    /// The interior of `hsum_fixed::<R, true>` in blocks of L outputs `out[R + x..R + x + L]`
+    /// (the last one overlapping its neighbour); returns the first `x` not done, `n` unless the
+    /// row is narrower than a block (the portable tail then finishes the row).
+    ///
+    /// # Safety
+    /// The CPU must have AVX2. The slices may have any lengths: the loop bound keeps every load
+    /// and store inside the shortest of them.
+    #[target_feature(enable = "avx2")]
+    pub unsafe fn hsum16_blocks<const R: usize>(
+        src: &[u16],
+        mask: &[u16],
+        out: &mut [u32],
+    ) -> usize {
+        let w = src.len().min(mask.len()).min(out.len());
+        let n = w.saturating_sub(2 * R);
+        let mut x = 0;
+        while x + L <= n {
+            // In bounds: x + d + L <= n + 2R = w for every tap d, and R + x + L <= w.
+            let mut acc = _mm256_setzero_si256();
+            for d in 0..=2 * R {
+                let k = (R + 1 - d.abs_diff(R)) as i16;
+                let s = _mm256_loadu_si256(src.as_ptr().add(x + d) as *const __m256i);
+                let m = _mm256_loadu_si256(mask.as_ptr().add(x + d) as *const __m256i);
+                let v = _mm256_and_si256(s, m);
+                // A constant weight of 1 to 4: LLVM turns the multiply into shifts and adds.
+                let v = if k == 1 {
+                    v
+                } else {
+                    _mm256_mullo_epi16(v, _mm256_set1_epi16(k))
+                };
+                acc = _mm256_add_epi16(acc, v);
+            }
+            let lo = _mm256_cvtepu16_epi32(_mm256_castsi256_si128(acc));
+            let hi = _mm256_cvtepu16_epi32(_mm256_extracti128_si256::<1>(acc));
+            let o = out.as_mut_ptr().add(R + x);
+            _mm256_storeu_si256(o as *mut __m256i, lo);
+            _mm256_storeu_si256(o.add(L / 2) as *mut __m256i, hi);
+            x += L;
+            // The last partial block as one whole block ending at n (rewriting a few outputs
+            // with the same values) instead of a scalar tail.
+            if x < n && x + L > n {
+                x = n - L;
+            }
+        }
+        x
+    }
+}
+
+/// The horizontal tent pass for reach `r` (1..=3), in u16 lanes when `narrow` (only where
+/// [`narrow_sums`] holds for the samples of `src`).
+fn hsum(isa: Isa, r: usize, narrow: bool, src: &[u16], mask: &[u16], out: &mut [u32]) {
+    #[cfg(target_arch = "x86_64")]
+    if narrow && isa == Isa::Avx2 && isa.is_supported() {
+        // SAFETY: AVX2 is present (checked above); the kernel checks its own bounds.
+        let x = unsafe {
+            match r {
+                1 => x86::hsum16_blocks::<1>(src, mask, out),
+                2 => x86::hsum16_blocks::<2>(src, mask, out),
+                _ => x86::hsum16_blocks::<3>(src, mask, out),
+            }
+        };
+        match r {
+            1 => hsum_tail::<1>(src, mask, out, x),
+            2 => hsum_tail::<2>(src, mask, out, x),
+            _ => hsum_tail::<3>(src, mask, out, x),
+        }
+        return;
+    }
+    match (r, narrow) {
+        (1, false) => hsum_r1(isa, src, mask, out),
+        (2, false) => hsum_r2(isa, src, mask, out),
+        (_, false) => hsum_r3(isa, src, mask, out),
+        (1, true) => hsum16_r1(isa, src, mask, out),
+        (2, true) => hsum16_r2(isa, src, mask, out),
+        (_, true) => hsum16_r3(isa, src, mask, out),
     }
 }
 
@@ -354,6 +478,7 @@ type FinishRow<'f> = &'f dyn Fn(&Window, usize, usize, &mut [u16]);
 /// sums of `sources` (the second optional) up to row `y + r`, hands the window to `finish`
 /// with the row's normalisation key, and fixes up the columns whose clamped window holds no
 /// site. [`Isa::Scalar`], and tents the vector kernels do not cover, run `pixel` instead.
+/// `max` bounds every sample of the sources (it selects the u16 horizontal sums).
 #[allow(clippy::too_many_arguments)]
 fn drive_rows(
     isa: Isa,
@@ -361,6 +486,7 @@ fn drive_rows(
     c: Channel,
     tent: Tent,
     sources: [Option<&Plane<u16>>; 2],
+    max: u16,
     rows: Range<usize>,
     out: &mut [u16],
     scratch: &mut InterpScratch,
@@ -382,6 +508,7 @@ fn drive_rows(
         }
         return;
     }
+    let narrow = narrow_sums(r, max);
     // The next source row whose horizontal sums go into the ring.
     let mut next = rows.start.saturating_sub(r);
     for y in rows.clone() {
@@ -394,7 +521,14 @@ fn drive_rows(
                 let rings = [&mut scratch.hsum, &mut scratch.hsum_p];
                 for (src, hs) in sources.iter().zip(rings) {
                     if let Some(src) = src {
-                        hsum(isa, r, src.row(next), m, &mut hs[slot * w..(slot + 1) * w]);
+                        hsum(
+                            isa,
+                            r,
+                            narrow,
+                            src.row(next),
+                            m,
+                            &mut hs[slot * w..(slot + 1) * w],
+                        );
                     }
                 }
             }
@@ -425,7 +559,7 @@ fn drive_rows(
 
 /// Interpolates class `c` of `src` for output `rows` into `out` (those rows, row-major).
 /// With `keep_sites`, the class's own sites keep their sample (P_highres); otherwise every
-/// pixel is the normalised convolution (C_lowres, P_c,lowres).
+/// pixel is the normalised convolution (C_lowres, P_c,lowres). No sample of `src` exceeds `max`.
 #[allow(clippy::too_many_arguments)]
 pub fn normconv_rows(
     isa: Isa,
@@ -433,6 +567,7 @@ pub fn normconv_rows(
     table: &ClassRows,
     c: Channel,
     src: &Plane<u16>,
+    max: u16,
     rows: Range<usize>,
     keep_sites: bool,
     out: &mut [u16],
@@ -455,15 +590,18 @@ pub fn normconv_rows(
     };
     let sources = [Some(src), None];
     drive_rows(
-        isa, table, c, tent, sources, rows, out, scratch, &pixel, &finish,
+        isa, table, c, tent, sources, max, rows, out, scratch, &pixel, &finish,
     );
 }
 
-/// The fused colour restore: `sum k * a` and `sum k * b` over the live rows of two windows with
-/// the same weights, each normalised (`C_low`, `P_c,low`), then the ratio with `p` (P_high).
+/// The fused colour restore: `sum k * a` and `sum k * b` over the `N` live rows of two windows
+/// with the same weights, each normalised (`C_low`, `P_c,low`), then the ratio with `p`
+/// (P_high). `N` is a compile-time count so the row pointers and weights stay in registers and
+/// the block loop carries no bounds checks; the quotients stay in 32-bit lanes into the ratio
+/// ([`normalise_i32`], [`ratio_i32`]: the same values as the u16 reference functions).
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn restore_body(
+fn restore_body<const N: usize>(
     rows_a: &[&[u32]],
     rows_b: &[&[u32]],
     weights: &[u32],
@@ -474,20 +612,18 @@ fn restore_body(
     out: &mut [u16],
 ) {
     let w = out.len();
-    let live = rows_a
-        .len()
-        .min(rows_b.len())
-        .min(weights.len())
-        .min(MAX_WINDOW);
-    let ra: [&[u32]; MAX_WINDOW] =
-        std::array::from_fn(|i| if i < live { &rows_a[i][..w] } else { &[][..] });
-    let rb: [&[u32]; MAX_WINDOW] =
-        std::array::from_fn(|i| if i < live { &rows_b[i][..w] } else { &[][..] });
+    let ra: [&[u32]; N] = std::array::from_fn(|i| &rows_a[i][..w]);
+    let rb: [&[u32]; N] = std::array::from_fn(|i| &rows_b[i][..w]);
+    let k: [u32; N] = std::array::from_fn(|i| weights[i]);
     let (recip, p) = (&recip[..w], &p[..w]);
+    let lane = |a: u32, b: u32, rc: f32, p: u16| {
+        let (cl, pcl) = (normalise_i32(a, rc), normalise_i32(b, rc));
+        ratio_i32(p, pcl, cl, floor, max) as u16
+    };
     let mut x = 0;
     while x + L <= w {
         let (mut a, mut b) = ([0u32; L], [0u32; L]);
-        for ((rowa, rowb), &k) in ra.iter().zip(&rb).zip(weights).take(live) {
+        for ((rowa, rowb), &k) in ra.iter().zip(&rb).zip(&k) {
             let va: &[u32; L] = rowa[x..x + L].try_into().unwrap();
             let vb: &[u32; L] = rowb[x..x + L].try_into().unwrap();
             for i in 0..L {
@@ -499,23 +635,28 @@ fn restore_body(
         let pv: &[u16; L] = p[x..x + L].try_into().unwrap();
         let o: &mut [u16; L] = (&mut out[x..x + L]).try_into().unwrap();
         for i in 0..L {
-            let (cl, pcl) = (normalise_f32(a[i], rc[i]), normalise_f32(b[i], rc[i]));
-            o[i] = ratio_pixel(pv[i], pcl, cl, floor, max);
+            o[i] = lane(a[i], b[i], rc[i], pv[i]);
         }
         x += L;
+        // The row's last partial block as one whole block ending at w: it rewrites a few
+        // outputs with the same values (they depend on the inputs only), instead of a scalar
+        // tail of up to L - 1 pixels per row.
+        if x < w && x + L > w {
+            x = w - L;
+        }
     }
     for x in x..w {
         let (mut a, mut b) = (0u32, 0u32);
-        for ((rowa, rowb), &k) in ra.iter().zip(&rb).zip(weights).take(live) {
+        for ((rowa, rowb), &k) in ra.iter().zip(&rb).zip(&k) {
             a += k * rowa[x];
             b += k * rowb[x];
         }
-        let (cl, pcl) = (normalise_f32(a, recip[x]), normalise_f32(b, recip[x]));
-        out[x] = ratio_pixel(p[x], pcl, cl, floor, max);
+        out[x] = lane(a, b, recip[x], p[x]);
     }
 }
 
 multiversion! {
+    /// One row of the fused restore; the windows hold at most [`MAX_WINDOW`] live rows.
     fn restore_row(
         rows_a: &[&[u32]],
         rows_b: &[&[u32]],
@@ -526,7 +667,16 @@ multiversion! {
         max: u16,
         out: &mut [u16],
     ) {
-        restore_body(rows_a, rows_b, weights, recip, p, floor, max, out)
+        let n = rows_a.len().min(rows_b.len()).min(weights.len());
+        macro_rules! by_count {
+            ($($n:literal)*) => {
+                match n {
+                    $($n => restore_body::<$n>(rows_a, rows_b, weights, recip, p, floor, max, out),)*
+                    _ => unreachable!("a window of more than {MAX_WINDOW} rows"),
+                }
+            };
+        }
+        by_count!(0 1 2 3 4 5 6 7)
     }
 }
 
@@ -564,6 +714,6 @@ pub fn restore_rows(
     };
     let sources = [Some(raw), Some(p_high)];
     drive_rows(
-        isa, table, c, tent, sources, rows, out, scratch, &pixel, &finish,
+        isa, table, c, tent, sources, max, rows, out, scratch, &pixel, &finish,
     );
 }

@@ -26,13 +26,21 @@ pub fn recip_of(den: u32) -> f32 {
 /// slower: x86 has no 32x32->64 lane multiply beyond the even-lane `pmuludq`.)
 #[inline(always)]
 pub fn normalise_f32(num: u32, recip: f32) -> u16 {
+    normalise_i32(num, recip) as u16
+}
+
+/// [`normalise_f32`] before its narrowing to u16: the same value, in `0..=65535`, as i32. Row
+/// kernels that go on computing with the quotient (the ratio restore) keep it in 32-bit lanes
+/// instead of packing to u16 and widening again.
+#[inline(always)]
+pub fn normalise_i32(num: u32, recip: f32) -> i32 {
     // `num < 2^24`, so the signed conversion is exact and a single instruction per lane.
     let q = (num as i32) as f32 * recip + 0.5;
     // A plain compare (not `f32::min`, whose NaN rule costs extra instructions; q is never NaN).
     let q = if q < 65535.0 { q } else { 65535.0 };
     // SAFETY: q is in [0.5, 65535] (num >= 0, recip > 0, capped), so the truncation to i32 is
     // defined; the unchecked form vectorises without saturation fix-ups.
-    unsafe { q.to_int_unchecked::<i32>() as u16 }
+    unsafe { q.to_int_unchecked::<i32>() }
 }
 
 /// The tent kernel of one channel class: weight `radius - |d|` for `|d| < radius`, separable.

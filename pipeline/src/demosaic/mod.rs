@@ -10,10 +10,15 @@
 //! and one of three denoisers ([`Denoise`]): the default impulse filter on the raw mosaic
 //! (keeps 1-3 px detail), the paper's exact 7x7 median of each interpolated plane, or none.
 //!
-//! All arithmetic is integer (u16 samples, u32 sums, fixed-point reciprocals) except the
-//! ratio, which is IEEE f32 with one rounding rule, so the output is bit-identical on x86_64
-//! and aarch64. [`Demosaicer::new`] makes every buffer; [`Demosaicer::process`] writes into the
-//! caller's planes and allocates nothing (with `threads == 1`; see [`DemosaicConfig::threads`]).
+//! All arithmetic is integer (u16 samples, integer sums) except the normalisation by an f32
+//! reciprocal and the ratio, which are IEEE f32 with one rounding rule, so the output is
+//! bit-identical on x86_64 and aarch64. [`Demosaicer::new`] makes every buffer;
+//! [`Demosaicer::process`] writes into the caller's planes and allocates nothing (with
+//! `threads == 1`; see [`DemosaicConfig::threads`]).
+//!
+//! On one thread the default method runs band by band (filter, P_high, then the three colour
+//! restores of 64 rows), so the intermediate planes are read back from cache; with more threads
+//! each stage runs over all bands in parallel before the next.
 
 mod impulse;
 mod interp;
@@ -119,9 +124,10 @@ struct Band {
     p_c_low: Vec<u16>,
 }
 
-/// Rows per band when running in parallel: 64 rows keep the halo a band recomputes (up to 2 x 3
-/// rows of horizontal sums) under 10% and still give rayon a dozen pieces of a 736-row frame to
-/// balance two to eight cores.
+/// Rows per band: 64 rows keep the halo a band recomputes (up to 2 x 3 rows of horizontal sums)
+/// under 10%, give rayon a dozen pieces of a 736-row frame to balance two to eight cores, and
+/// keep a band's rows of the filtered mosaic and P_high (2 x 64 x 2 B per column, 340 KB at
+/// 1320 columns) in L2 for the three colour passes that read them.
 const BAND_ROWS: usize = 64;
 
 /// The demosaic stage, sized for one geometry and tile, owning all of its scratch.
@@ -195,7 +201,12 @@ impl Demosaicer {
         }
         let threads = config.threads.max(1);
         let layout = Layout::new(cfa)?;
-        let band_rows = if threads == 1 {
+        // Bands on one thread too for the fused method (`run` makes each band's filtered
+        // mosaic and P_high just ahead of its colour passes, which read them from cache). The
+        // staged methods keep one band on one thread: bands there would only add halo rows
+        // (the median's six per band).
+        let fused = config.method == Method::Paper && config.denoise != Denoise::Median7;
+        let band_rows = if threads == 1 && !fused {
             height
         } else {
             BAND_ROWS.min(height)
@@ -297,6 +308,60 @@ impl Demosaicer {
         let max = mosaic.white_level() - mosaic.black_level();
         let filter = cfg.denoise == Denoise::Impulse;
 
+        // Without a median between them, the paper method runs steps 2 (colour), 4 and 5 fused
+        // per colour below; stage 2 then only builds P_high.
+        let fused = cfg.method == Method::Paper && pre_median.is_none();
+
+        // On one thread the fused method runs band by band: each band's rows of the filtered
+        // mosaic and of P_high are made just ahead of its colour passes (their reach below the
+        // band) and read back from cache, instead of three whole-plane passes with the planes
+        // streamed from memory between them. The same rows and kernels as the staged order.
+        if fused && !parallel {
+            let h = raw.height();
+            let reach = layout.max_reach();
+            let (mut raw_done, mut p_done) = (0, 0);
+            let [r, g, b, p] = &mut out.planes;
+            for band in bands.iter_mut() {
+                let p_end = (band.rows.end + reach).min(h);
+                let raw_end = (p_end + reach).min(h);
+                let raw_rows = &mut raw.data_mut()[raw_done * w..raw_end * w];
+                let span = raw_done..raw_end;
+                impulse_rows(cfg.isa, mosaic, layout, impulse, filter, span, raw_rows);
+                raw_done = raw_end;
+                let raw: &Plane<u16> = raw;
+                let p_rows = &mut p.data_mut()[p_done * w..p_end * w];
+                let (span, scratch) = (p_done..p_end, &mut band.interp);
+                normconv_rows(
+                    cfg.isa,
+                    layout,
+                    phases,
+                    Channel::P,
+                    raw,
+                    max,
+                    span,
+                    true,
+                    p_rows,
+                    scratch,
+                );
+                p_done = p_end;
+                let p: &Plane<u16> = p;
+                let (y0, y1) = (band.rows.start * w, band.rows.end * w);
+                for (c, plane) in [
+                    (Channel::R, &mut *r),
+                    (Channel::G, &mut *g),
+                    (Channel::B, &mut *b),
+                ] {
+                    let rows = &mut plane.data_mut()[y0..y1];
+                    let (span, floor) = (band.rows.clone(), cfg.ratio_floor);
+                    let scratch = &mut band.interp;
+                    restore_rows(
+                        cfg.isa, layout, phases, c, raw, p, span, floor, max, rows, scratch,
+                    );
+                }
+            }
+            return;
+        }
+
         // Stage 1: black level, white cap and (default) the impulse filter, on the mosaic.
         for_bands(parallel, bands, raw.data_mut(), w, |band, rows| {
             impulse_rows(
@@ -309,10 +374,6 @@ impl Demosaicer {
                 rows,
             )
         });
-
-        // Without a median between them, the paper method runs steps 2 (colour), 4 and 5 fused
-        // per colour below; stage 2 then only builds P_high.
-        let fused = cfg.method == Method::Paper && pre_median.is_none();
 
         // Stage 2: P_high (own sites kept) and C_low of each colour, into the output planes or,
         // when a median follows, into the pre-median planes.
@@ -333,6 +394,7 @@ impl Demosaicer {
                         phases,
                         c,
                         raw,
+                        max,
                         r,
                         keep,
                         rows,
@@ -386,6 +448,7 @@ impl Demosaicer {
                         phases,
                         c,
                         p,
+                        max,
                         band.rows.clone(),
                         false,
                         pcl,

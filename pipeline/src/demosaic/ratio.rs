@@ -11,14 +11,21 @@ use super::simd::multiversion;
 /// One pixel: the reference and the definition the row kernel follows.
 #[inline(always)]
 pub fn ratio_pixel(p_high: u16, p_c_low: u16, c_low: u16, floor: u16, max: u16) -> u16 {
+    ratio_i32(p_high, p_c_low as i32, c_low as i32, floor, max) as u16
+}
+
+/// [`ratio_pixel`] on `P_c,low` and `C_low` given as i32 in `0..=65535` (the same value, as
+/// i32): the fused restore computes both in 32-bit lanes and never narrows them to u16.
+#[inline(always)]
+pub fn ratio_i32(p_high: u16, p_c_low: i32, c_low: i32, floor: u16, max: u16) -> i32 {
     // Branch-free so the row loop vectorises: divide by at least 1, then select.
     let v = (p_high as f32 * c_low as f32) / p_c_low.max(1) as f32 + 0.5;
     // A plain compare rather than `f32::min` (whose NaN rule costs instructions; v is finite).
     let v = if v < max as f32 { v } else { max as f32 };
     // SAFETY: v is in [0.5, 65535] (non-negative operands, a divisor of at least 1, capped at
     // `max`), so truncation to i32 is defined; the unchecked form lets the loop vectorise.
-    let restored = unsafe { v.to_int_unchecked::<i32>() } as u16;
-    if p_c_low < floor.max(1) {
+    let restored = unsafe { v.to_int_unchecked::<i32>() };
+    if p_c_low < floor.max(1) as i32 {
         c_low
     } else {
         restored

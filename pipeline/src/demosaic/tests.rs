@@ -119,6 +119,49 @@ fn every_isa_equals_the_per_pixel_reference_on_random_mosaics() {
     }
 }
 
+/// The horizontal sums run in u16 lanes only where they cannot overflow (12-bit data above);
+/// 14-bit data takes the u16 path at reach 1 and the u32 path at reach 2, 16-bit data the u32
+/// path everywhere. Both must still be the reference's bits.
+#[test]
+fn wide_samples_equal_the_per_pixel_reference_on_both_sum_widths() {
+    let (w, h) = (132, 36);
+    for (bits, black, white) in [(14u8, 200u16, 16383u16), (16, 1000, 65535)] {
+        for name in ["SCF1WGWR", "RGBP"] {
+            let tile = CfaTile::parse(name).unwrap();
+            let mut rng = Rng::new(bits as u64);
+            let top = 1u32 << bits;
+            let data: Vec<u16> = (0..w * h).map(|_| rng.below(top)).collect();
+            let m = MosaicView::new(&data, w, h, w, bits, black, white).unwrap();
+            for denoise in DENOISERS {
+                let cfg = DemosaicConfig {
+                    denoise,
+                    ..Default::default()
+                };
+                let want = reference::demosaic(&m, tile, &cfg).unwrap();
+                for isa in Isa::all_supported() {
+                    let cfg = DemosaicConfig { isa, ..cfg };
+                    let mut d = Demosaicer::new(w, h, tile, cfg).unwrap();
+                    let mut got = Rgbp::new(w, h);
+                    d.process(&m, &mut got).unwrap();
+                    for c in Channel::ALL {
+                        let (g, r) = (got.plane(c).data(), want.plane(c).data());
+                        if let Some(i) = (0..g.len()).find(|&i| g[i] != r[i]) {
+                            panic!(
+                                "{bits}-bit {name} {denoise:?} {isa} {c:?}: pixel ({}, {}) is {} \
+                                 but the reference says {}",
+                                i % w,
+                                i / w,
+                                g[i],
+                                r[i]
+                            );
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
 #[test]
 fn outputs_stay_in_range_on_extreme_mosaics() {
     let (w, h) = (36, 20);
@@ -311,5 +354,24 @@ fn speed_on_a_1320x736_frame_all_threads() {
                 times[30]
             );
         }
+    }
+}
+
+/// Two default demosaics of a 1320x736 frame and nothing else, for instruction counts of the
+/// stage alone without building the `mesopic` binary: `valgrind --tool=callgrind
+/// --toggle-collect='*Demosaicer::process*' <test binary> --ignored --exact
+/// demosaic::tests::instruction_probe_1320x736`, then the count over 2 x 1320 x 736 pixels.
+/// (`tools/bench/callgrind.sh` remains the reference figure, inside the whole frame.)
+#[test]
+#[ignore = "for callgrind; does no timing and checks nothing"]
+fn instruction_probe_1320x736() {
+    let (w, h) = (1320, 736);
+    let mut rng = Rng::new(5);
+    let data: Vec<u16> = (0..w * h).map(|_| rng.below(4096)).collect();
+    let m = MosaicView::new(&data, w, h, w, 12, 64, 4095).unwrap();
+    let mut d = Demosaicer::new(w, h, CfaTile::default(), DemosaicConfig::default()).unwrap();
+    let mut out = Rgbp::new(w, h);
+    for _ in 0..2 {
+        d.process(&m, &mut out).unwrap();
     }
 }
