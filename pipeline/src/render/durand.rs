@@ -19,15 +19,22 @@
 //! brute-force bilateral ([`bilateral_reference`]) is measured in this module's tests.
 //!
 //! Reduced resolution, twice: the grid has one cell per spatial sigma (26 px at 1320x736) and
-//! per 0.4 decade, and it is splatted from a quarter of the pixels (the renderer hands
-//! [`ToneMap::analyse`] only the samples it asks for with [`ToneMap::sample_step`]). Both
-//! errors are measured in `grid_bilateral_is_close_to_the_brute_force_one`.
+//! per 0.4 decade, and it is splatted from every `step`-th pixel of every `step`-th row (the
+//! renderer hands [`ToneMap::analyse`] only the samples it asks for with
+//! [`ToneMap::sample_step`]). The step follows the grid: at least [`SAMPLES_PER_SIGMA`]
+//! samples per spatial sigma, and never below 2 (with the default sigma: 2 below 960 px of the
+//! larger side, 3 below 1280, 4 below 1600, so 4 at 1320x736: a sixteenth of the pixels).
+//! Both errors are measured in `grid_bilateral_is_close_to_the_brute_force_one` (320x240) and
+//! `grid_bilateral_at_the_benchmark_size_is_close_to_the_brute_force_one`.
 //!
 //! Slicing per row ([`ToneMap::gains_row`]): the grid is first interpolated to the row (one
 //! x-z slice, linear in y), then each pixel interpolates the four (sum, count) pairs around
-//! it in x and z (with AVX2: 16-byte loads of each pixel's two (sum, count) pairs and a
-//! transpose, `quads`). [`Durand::base_row`] (trilinear
-//! in the grid itself) is the per-pixel reference, and what `Isa::Scalar` runs.
+//! it in x and z (with AVX2: 16-byte loads of each pixel's two (sum, count) pairs, the lerps
+//! on the loaded quads and a partial transpose, `slice_lerp8`; the gain's exp2 in the same
+//! loop). [`Durand::base_row`] (trilinear in the grid itself) is the per-pixel reference, and
+//! what `Isa::Scalar` runs. The grid's blur and the splat's cell indices run the best ISA of
+//! the CPU whatever the renderer's `Isa` (they give the same bits on every ISA, and
+//! [`ToneInput`] carries none).
 //!
 //! "Image size" is the larger side (1320 x 736: sigma 26.4 px). `min_base` and `max_base` are
 //! the 0.5% and 99.5% points of the base values of the grid's cells weighted by the samples
@@ -41,7 +48,7 @@ use crate::error::PipelineError;
 use crate::radiance::bands;
 
 use super::fastmath;
-use super::simd::multiversion;
+use super::simd::{multiversion, multiversion_ops};
 use super::tonemap::{check_tau, Anchor, ToneInput, ToneMap, DEFAULT_TAU_S};
 use crate::isa::Isa;
 
@@ -63,6 +70,20 @@ const BASE_BIN_LOG10: f32 = 0.01;
 const BASE_TAIL: f32 = 0.005;
 /// Below this interpolated count the base is the pixel's own value (no neighbours in range).
 const MIN_WEIGHT: f32 = 1e-6;
+/// Samples per spatial sigma (per axis) that the automatic splat step keeps. Why 6.4: at
+/// 1320x736 (sigma 26.4 px, step 4) the grid's error against the brute force grows from mean
+/// 0.0050 / p99 0.0188 log10 at step 2 to 0.0053 / 0.0211, and the change of the base between
+/// two draws of +-0.1 decade pixel noise from 0.0032 to 0.0040 mean; at step 8 (3.3 samples
+/// per sigma) the error is 0.0065 / 0.0281 and the noise change 0.0064
+/// (`grid_bilateral_at_the_benchmark_size_is_close_to_the_brute_force_one`).
+pub const SAMPLES_PER_SIGMA: f64 = 6.4;
+/// The smallest automatic splat step. Why 2: the fixed step before the automatic one, whose
+/// error at 3.2 samples per sigma (320x240) `grid_bilateral_is_close_to_the_brute_force_one`
+/// bounds; a finer step would make small frames slower than they were.
+const MIN_AUTO_SPLAT_STEP: usize = 2;
+/// The largest splat step. Why 16: a bound on the sample buffers' shapes; a step beyond the
+/// grid's cell would leave cells without samples.
+const MAX_SPLAT_STEP: usize = 16;
 
 /// Settings of [`Durand`] (Durand & Dorsey 2002's parameters, in log10 units).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -77,9 +98,11 @@ pub struct DurandParams {
     pub target_contrast_log10: f64,
     /// Largest compression factor (1: never expand contrast).
     pub max_compression: f64,
-    /// Splat every n-th pixel of every n-th row (2: a quarter of the pixels; the grid's cells
-    /// are tens of pixels wide, so subsampling changes the base by far less than 0.01 log10).
-    pub splat_step: usize,
+    /// Splat every n-th pixel of every n-th row; `None` (the default): the largest step that
+    /// leaves [`SAMPLES_PER_SIGMA`] samples per spatial sigma, at least 2 (see the module
+    /// docs; the grid's cells are tens of pixels wide, so the subsampling moves the base by
+    /// well under 0.01 log10).
+    pub splat_step: Option<usize>,
     /// Time constant of the base-range anchors, s.
     pub tau_s: f64,
 }
@@ -92,7 +115,7 @@ impl Default for DurandParams {
             sigma_range: 0.4,
             target_contrast_log10: 5f64.log10(),
             max_compression: 1.0,
-            splat_step: 2,
+            splat_step: None,
             tau_s: DEFAULT_TAU_S,
         }
     }
@@ -114,11 +137,13 @@ impl DurandParams {
         pos("durand.sigma_range", self.sigma_range)?;
         pos("durand.target_contrast_log10", self.target_contrast_log10)?;
         pos("durand.max_compression", self.max_compression)?;
-        if !(1..=16).contains(&self.splat_step) {
-            return Err(PipelineError::value(
-                "durand.splat_step",
-                format!("{}; expected 1 to 16", self.splat_step),
-            ));
+        if let Some(step) = self.splat_step {
+            if !(1..=MAX_SPLAT_STEP).contains(&step) {
+                return Err(PipelineError::value(
+                    "durand.splat_step",
+                    format!("{step}; expected 1 to {MAX_SPLAT_STEP}"),
+                ));
+            }
         }
         check_tau(self.tau_s)
     }
@@ -135,6 +160,8 @@ struct SplatJob<'a> {
 #[derive(Debug)]
 pub struct Durand {
     params: DurandParams,
+    /// The splat step (`params.splat_step` or the automatic one).
+    step: usize,
     width: usize,
     height: usize,
     threads: usize,
@@ -151,11 +178,16 @@ pub struct Durand {
     /// Per-thread splat grids (pairs value, count), then the summed raw grid and two blur
     /// buffers.
     splats: Vec<Vec<f32>>,
-    /// Per thread: one sample row's grid index (value slot) per sample, `u32::MAX` where
-    /// the sample takes no part.
+    /// Per thread: one sample row's grid index (value slot) per sample, `trash` where the
+    /// sample takes no part.
     splat_idx: Vec<Vec<u32>>,
-    /// The nearest spatial cell of every sample column (every `splat_step`-th column).
+    /// The nearest spatial cell of every sample column (every `splat_step`-th column), and
+    /// its offset in the grid (`2 gz` floats per cell) for this frame's `gz`.
     col_near_samp: Vec<u32>,
+    col_off_samp: Vec<u32>,
+    /// The slot (value, count) past the grid where the splat adds the samples that take no
+    /// part (cleared every frame), so its run loop needs no test for them.
+    trash: usize,
     raw: Vec<f32>,
     blur_a: Vec<f32>,
     blur_b: Vec<f32>,
@@ -164,6 +196,10 @@ pub struct Durand {
     row_near: Vec<u32>,
     col_lo: Vec<u32>,
     col_w: Vec<f32>,
+    /// The largest `col_lo` (the slice's bound check).
+    col_lo_max: usize,
+    /// `col_lo` times this frame's `2 gz`: each column's offset in the row slice.
+    col_off: Vec<u32>,
     /// Histogram of cell base values (count-weighted), for the base range.
     base_hist: Vec<f32>,
     max_anchor: Anchor,
@@ -191,14 +227,22 @@ impl Durand {
             .sigma_spatial_px
             .unwrap_or(params.sigma_spatial_frac * width.max(height) as f64)
             .max(1.0) as f32;
+        let step = params.splat_step.unwrap_or_else(|| {
+            ((f64::from(sigma_s) / SAMPLES_PER_SIGMA) as usize)
+                .clamp(MIN_AUTO_SPLAT_STEP, MAX_SPLAT_STEP)
+        });
         let inv = 1.0 / sigma_s;
         let cells = |n: usize| ((n - 1) as f32 * inv).ceil() as usize + 1 + 2 * PAD;
         let (gx, gy) = (cells(width), cells(height));
         let gz_max = MAX_RANGE_CELLS + 2 * PAD;
         let size = gx * gy * gz_max * 2;
         let near = |i: usize| ((i as f32 * inv).round() as usize + PAD) as u32;
+        let col_lo: Vec<u32> = (0..width)
+            .map(|x| (x as f32 * inv).floor() as u32 + PAD as u32)
+            .collect();
         Ok(Durand {
             params,
+            step,
             width,
             height,
             threads,
@@ -209,18 +253,20 @@ impl Durand {
             gy,
             gz: 1 + 2 * PAD,
             lo: 0.0,
-            splats: (0..threads).map(|_| vec![0.0; size]).collect(),
+            splats: (0..threads).map(|_| vec![0.0; size + 2]).collect(),
             splat_idx: (0..threads)
-                .map(|_| vec![0; width.div_ceil(params.splat_step)])
+                .map(|_| vec![0; width.div_ceil(step)])
                 .collect(),
-            col_near_samp: (0..width).step_by(params.splat_step).map(near).collect(),
+            col_near_samp: (0..width).step_by(step).map(near).collect(),
+            col_off_samp: vec![0; width.div_ceil(step)],
+            trash: size,
             raw: vec![0.0; size],
             blur_a: vec![0.0; size],
             blur_b: vec![0.0; size],
             row_near: (0..height).map(near).collect(),
-            col_lo: (0..width)
-                .map(|x| (x as f32 * inv).floor() as u32 + PAD as u32)
-                .collect(),
+            col_lo_max: col_lo.iter().copied().max().unwrap_or(0) as usize,
+            col_off: vec![0; width],
+            col_lo,
             col_w: (0..width)
                 .map(|x| {
                     let f = x as f32 * inv;
@@ -290,16 +336,14 @@ impl Durand {
     /// The grid interpolated to row `y` (linear in y between its two grid rows): an x-z slice
     /// of `gx * gz` (value sum, count) pairs, so that each pixel then needs only the four
     /// pairs around it.
-    fn slice_row(&self, y: usize, out: &mut [f32]) {
+    fn slice_row(&self, isa: Isa, y: usize, out: &mut [f32]) {
         let fy = y as f32 * self.inv_sigma_s;
         let y0 = fy.floor() as usize + PAD;
         let wy = fy - fy.floor();
         let n = self.gx * self.gz * 2;
         let g = &self.blur_a;
         let (a, b) = (&g[y0 * n..(y0 + 1) * n], &g[(y0 + 1) * n..(y0 + 2) * n]);
-        for ((o, &a), &b) in out[..n].iter_mut().zip(a).zip(b) {
-            *o = (1.0 - wy) * a + wy * b;
-        }
+        lerp_rows(isa, wy, a, b, &mut out[..n]);
     }
 
     /// Sums the per-thread grids into `raw` and blurs it into `blur_a`.
@@ -307,28 +351,47 @@ impl Durand {
         let n = self.gx * self.gy * self.gz * 2;
         let (raw, splats) = (&mut self.raw[..n], &mut self.splats);
         raw.fill(0.0);
+        let trash = self.trash;
         for s in splats.iter_mut() {
             for (r, v) in raw.iter_mut().zip(&mut s[..n]) {
                 *r += *v;
                 *v = 0.0;
             }
+            s[trash..trash + 2].fill(0.0);
         }
         let (gx, gy, gz) = (self.gx, self.gy, self.gz);
-        // z, then x, then y: raw -> a -> b -> a.
-        blur_axis(&self.raw[..n], &mut self.blur_a[..n], gy * gx, gz, 1);
-        blur_axis(&self.blur_a[..n], &mut self.blur_b[..n], gy, gx, gz);
-        blur_axis(&self.blur_b[..n], &mut self.blur_a[..n], 1, gy, gx * gz);
+        // z, then x, then y: raw -> a -> b -> a. Every ISA gives the same bits (plain
+        // multiplies and adds in the same order), so this takes the best one, as the splat.
+        let isa = Isa::detect();
+        blur_axis(isa, &self.raw[..n], &mut self.blur_a[..n], gy * gx, gz, 1);
+        blur_axis(isa, &self.blur_a[..n], &mut self.blur_b[..n], gy, gx, gz);
+        blur_axis(
+            isa,
+            &self.blur_b[..n],
+            &mut self.blur_a[..n],
+            1,
+            gy,
+            gx * gz,
+        );
     }
 }
 
-/// [1 4 6 4 1] / 16 along one grid axis. The grid is `outer` independent blocks; each block is
-/// a line of `len` elements along the axis, and each element is `inner` consecutive (value,
-/// count) pairs (1 for the z axis, a whole z column for x, a whole x-z plane for y). Taps
-/// outside the grid count as 0 (the padding cells are empty anyway).
-///
-/// Written as five shifted multiply-adds over each whole block (the shift of tap `t` is
-/// `(t - 2) * inner` pairs), so every loop is a plain contiguous one that vectorises.
-fn blur_axis(src: &[f32], dst: &mut [f32], outer: usize, len: usize, inner: usize) {
+multiversion! {
+    /// [1 4 6 4 1] / 16 along one grid axis. The grid is `outer` independent blocks; each
+    /// block is a line of `len` elements along the axis, and each element is `inner`
+    /// consecutive (value, count) pairs (1 for the z axis, a whole z column for x, a whole x-z
+    /// plane for y). Taps outside the grid count as 0 (the padding cells are empty anyway).
+    ///
+    /// Written as five shifted multiply-adds over each whole block (the shift of tap `t` is
+    /// `(t - 2) * inner` pairs), so every loop is a plain contiguous one that vectorises.
+    fn blur_axis(src: &[f32], dst: &mut [f32], outer: usize, len: usize, inner: usize) {
+        blur_axis_body(src, dst, outer, len, inner)
+    }
+}
+
+/// The body of [`blur_axis`].
+#[inline(always)]
+fn blur_axis_body(src: &[f32], dst: &mut [f32], outer: usize, len: usize, inner: usize) {
     // The binomial approximation of a Gaussian of sigma 1 cell (Chen et al. 2007).
     const K: [f32; 5] = [1.0 / 16.0, 4.0 / 16.0, 6.0 / 16.0, 4.0 / 16.0, 1.0 / 16.0];
     let run = inner * 2;
@@ -365,6 +428,15 @@ fn blur_axis(src: &[f32], dst: &mut [f32], outer: usize, len: usize, inner: usiz
     }
 }
 
+multiversion_ops! {
+    /// `out = a + w (b - a)` (one multiply-add a lane where the ISA has them).
+    fn lerp_rows<O>(w: f32, a: &[f32], b: &[f32], out: &mut [f32]) {
+        for ((o, &a), &b) in out.iter_mut().zip(a).zip(b) {
+            *o = O::madd(w, b - a, a);
+        }
+    }
+}
+
 /// Per-frame constants of [`slice_gains`].
 struct SliceK {
     /// Floats per x column of the slice (`2 gz`).
@@ -374,11 +446,10 @@ struct SliceK {
     zmax: f32,
 }
 
-/// Checks the one bound every index of [`slice_base`] relies on: `(x0 + 2) * 2 gz <=
-/// slice.len()` for every column's `x0` (true by construction in `Durand::new`; checked once
-/// per row so that the lane loops carry no bounds checks).
-fn slice_fits(k: &SliceK, slice: &[f32], col_lo: &[u32]) -> bool {
-    let max_x0 = col_lo.iter().copied().max().unwrap_or(0) as usize;
+/// Checks the one bound every index of [`slice_gains`] relies on: `(x0 + 2) * 2 gz <=
+/// slice.len()` for every column's `x0`, all at most `max_x0` (true by construction in
+/// `Durand::new`; checked once per row so that the lane loops carry no bounds checks).
+fn slice_fits(k: &SliceK, slice: &[f32], max_x0: usize) -> bool {
     (max_x0 + 2) * k.gz2 <= slice.len() && k.zmax < (k.gz2 / 2) as f32 - 1.0
 }
 
@@ -424,119 +495,129 @@ fn slice_base_generic(
     }
 }
 
-/// The four consecutive slice values `(a0, b0, a1, b1)` at `p + idx[k] + off` of eight pixels
-/// `k`, transposed into four vectors: eight 16-byte loads, two 4x4 transposes (cheaper than
-/// four gathers, which cost about five cycles each).
+/// The interpolated (value sum, count) of eight pixels `k` from the row slice at `p`: each
+/// pixel's four consecutive values `(a0, b0, a1, b1)` (z0 and z0 + 1) at `p + idx[k]` (column
+/// x0) and `(c0, d0, c1, d1)` one column on, by 16-byte loads (pixel k in the low 128-bit
+/// lane, k + 4 in the high one: cheaper than gathers, which cost about five cycles each).
+/// The x lerp runs on the loaded quads as they are (`wx` broadcast in each lane by one
+/// in-lane permute per pair of pixels), then one unpack stage pairs the z0 and z0 + 1 values
+/// for the z lerp, and one shuffle stage gives the sums and counts: 40 instructions where
+/// a full transpose before the lerps takes 44.
 ///
 /// # Safety
-/// The CPU must have AVX2; every `idx[k] + off + 4` must be within the slice at `p`.
+/// The CPU must have AVX2 and FMA; every `idx[k] + gz2 + 4` must be within the slice at `p`.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
+#[target_feature(enable = "avx2,fma")]
 #[inline]
-unsafe fn quads(
+unsafe fn slice_lerp8(
     p: *const f32,
     idx: &[u32; 8],
-    off: usize,
-) -> (
-    std::arch::x86_64::__m256,
-    std::arch::x86_64::__m256,
-    std::arch::x86_64::__m256,
-    std::arch::x86_64::__m256,
-) {
+    gz2: usize,
+    wx: std::arch::x86_64::__m256,
+    wz: std::arch::x86_64::__m256,
+) -> (std::arch::x86_64::__m256, std::arch::x86_64::__m256) {
     use std::arch::x86_64::*;
     // SAFETY: the caller's bounds.
     unsafe {
-        let ld = |k: usize| _mm_loadu_ps(p.add(idx[k] as usize + off));
-        // Pixel k in the low lane, pixel k + 4 in the high one.
-        let y: [__m256; 4] = std::array::from_fn(|k| {
-            _mm256_insertf128_ps::<1>(_mm256_castps128_ps256(ld(k)), ld(k + 4))
-        });
-        let t0 = _mm256_unpacklo_ps(y[0], y[1]);
-        let t1 = _mm256_unpackhi_ps(y[0], y[1]);
-        let t2 = _mm256_unpacklo_ps(y[2], y[3]);
-        let t3 = _mm256_unpackhi_ps(y[2], y[3]);
+        let ld = |k: usize, off: usize| {
+            let lo = _mm_loadu_ps(p.add(idx[k] as usize + off));
+            _mm256_insertf128_ps::<1>(
+                _mm256_castps128_ps256(lo),
+                _mm_loadu_ps(p.add(idx[k + 4] as usize + off)),
+            )
+        };
+        let lerp = |w: __m256, a: __m256, b: __m256| _mm256_fmadd_ps(w, _mm256_sub_ps(b, a), a);
+        // r[k] = (A0, B0, A1, B1) of pixels k | k + 4, lerped in x.
+        let r0 = lerp(_mm256_permute_ps::<0x00>(wx), ld(0, 0), ld(0, gz2));
+        let r1 = lerp(_mm256_permute_ps::<0x55>(wx), ld(1, 0), ld(1, gz2));
+        let r2 = lerp(_mm256_permute_ps::<0xaa>(wx), ld(2, 0), ld(2, gz2));
+        let r3 = lerp(_mm256_permute_ps::<0xff>(wx), ld(3, 0), ld(3, gz2));
+        // (A0 of k, k + 1, B0 of k, k + 1) and the same at z0 + 1, for k = 0 | 4 and 2 | 6.
+        let (t0, t1) = (_mm256_unpacklo_ps(r0, r1), _mm256_unpackhi_ps(r0, r1));
+        let (t2, t3) = (_mm256_unpacklo_ps(r2, r3), _mm256_unpackhi_ps(r2, r3));
+        // wz as (w0, w1, w0, w1 | w4, w5, w4, w5) and (w2, w3, w2, w3 | w6, w7, w6, w7).
+        let wzd = _mm256_castps_pd(wz);
+        let wz01 = _mm256_castpd_ps(_mm256_unpacklo_pd(wzd, wzd));
+        let wz23 = _mm256_castpd_ps(_mm256_unpackhi_pd(wzd, wzd));
+        let l01 = lerp(wz01, t0, t1);
+        let l23 = lerp(wz23, t2, t3);
         (
-            _mm256_shuffle_ps::<0x44>(t0, t2),
-            _mm256_shuffle_ps::<0xee>(t0, t2),
-            _mm256_shuffle_ps::<0x44>(t1, t3),
-            _mm256_shuffle_ps::<0xee>(t1, t3),
+            _mm256_shuffle_ps::<0x44>(l01, l23),
+            _mm256_shuffle_ps::<0xee>(l01, l23),
         )
     }
 }
 
-/// [`slice_pixel`] on a row with AVX2: eight pixels' eight (sum, count) values by sixteen
-/// 16-byte loads and two transposes ([`quads`]; the loads are what a pixel costs here).
+/// [`slice_pixel`] on a row with AVX2 and FMA, and the gains of [`gains_of_base`] in the same
+/// loop: eight pixels' eight (sum, count) values by sixteen 16-byte loads ([`slice_lerp8`];
+/// the loads are what a pixel costs here), the lerps as `a + w (b - a)` by fused
+/// multiply-adds. Not-finite `v` needs no mask for the slice: `max` sends a NaN coordinate
+/// to 0 (its second operand) and the clamps keep +-inf in range, so such lanes read valid
+/// cells; their gain is set to 0.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn slice_base_avx2(
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn slice_gains_avx2(
     k: &SliceK,
     slice: &[f32],
     col_lo: &[u32],
+    col_off: &[u32],
     col_w: &[f32],
+    (scale, offset): (f32, f32),
     log: &[f32],
     out: &mut [f32],
 ) {
+    use super::simd::Avx2;
     use std::arch::x86_64::*;
     let w = log.len().min(out.len()).min(col_lo.len()).min(col_w.len());
+    let w = w.min(col_off.len());
+    let w8 = w & !7;
     let mut x = 0;
     // SAFETY (whole block): every load and store is at x..x + 8 <= w of slices at least w
-    // long; every 16-byte slice load (at i and i + 2 gz) ends within slice.len() by
-    // `slice_fits` (checked by the caller): x0 <= max_x0, z0 <= gz - 2 because
-    // fz <= zmax < gz - 1.
+    // long; every 16-byte slice load (at i and i + 2 gz, i = x0 2 gz + 2 z0 with `col_off`
+    // = x0 2 gz) ends within slice.len() by `slice_fits` (checked by the caller): x0 <=
+    // max_x0, 0 <= z0 <= gz - 2 because 0 <= fz <= zmax < gz - 1.
     unsafe {
-        let lo = _mm256_set1_ps(k.lo);
+        // fz = (v - lo) / sigma_r + PAD as one multiply-add.
         let inv_r = _mm256_set1_ps(k.inv_r);
-        let pad = _mm256_set1_ps(PAD as f32);
+        let z_off = _mm256_set1_ps(PAD as f32 - k.lo * k.inv_r);
         let zero = _mm256_setzero_ps();
-        let one = _mm256_set1_ps(1.0);
         let zmax = _mm256_set1_ps(k.zmax);
         let minw = _mm256_set1_ps(MIN_WEIGHT);
-        let abs_mask = _mm256_castsi256_ps(_mm256_set1_epi32(0x7fff_ffff));
-        let inf = _mm256_set1_ps(f32::INFINITY);
-        let gz2 = _mm256_set1_epi32(k.gz2 as i32);
+        let scale_v = _mm256_set1_ps(scale);
+        let offset_v = _mm256_set1_ps(offset);
         let p = slice.as_ptr();
-        while x + 8 <= w {
+        while x < w8 {
             let v = _mm256_loadu_ps(log.as_ptr().add(x));
-            let finite = _mm256_cmp_ps::<_CMP_LT_OQ>(_mm256_and_ps(v, abs_mask), inf);
-            let vv = _mm256_blendv_ps(lo, v, finite);
-            let fz = _mm256_add_ps(_mm256_mul_ps(_mm256_sub_ps(vv, lo), inv_r), pad);
+            let fz = _mm256_fmadd_ps(v, inv_r, z_off);
             let fz = _mm256_min_ps(_mm256_max_ps(fz, zero), zmax);
             let z0 = _mm256_cvttps_epi32(fz);
             let wz = _mm256_sub_ps(fz, _mm256_cvtepi32_ps(z0));
-            let x0 = _mm256_loadu_si256(col_lo.as_ptr().add(x) as *const __m256i);
+            let off = _mm256_loadu_si256(col_off.as_ptr().add(x) as *const __m256i);
             let wx = _mm256_loadu_ps(col_w.as_ptr().add(x));
-            let i = _mm256_add_epi32(_mm256_mullo_epi32(x0, gz2), _mm256_add_epi32(z0, z0));
+            let i = _mm256_add_epi32(off, _mm256_add_epi32(z0, z0));
             let mut ii = [0u32; 8];
             _mm256_storeu_si256(ii.as_mut_ptr() as *mut __m256i, i);
-            let (a0, b0, a1, b1) = quads(p, &ii, 0);
-            let (c0, d0, c1, d1) = quads(p, &ii, k.gz2);
-            let uz = _mm256_sub_ps(one, wz);
-            let ux = _mm256_sub_ps(one, wx);
-            let lerp =
-                |a: __m256, b: __m256| _mm256_add_ps(_mm256_mul_ps(uz, a), _mm256_mul_ps(wz, b));
-            let num = _mm256_add_ps(
-                _mm256_mul_ps(ux, lerp(a0, a1)),
-                _mm256_mul_ps(wx, lerp(c0, c1)),
-            );
-            let den = _mm256_add_ps(
-                _mm256_mul_ps(ux, lerp(b0, b1)),
-                _mm256_mul_ps(wx, lerp(d0, d1)),
-            );
+            let (num, den) = slice_lerp8(p, &ii, k.gz2, wx, wz);
             let ok = _mm256_cmp_ps::<_CMP_GT_OQ>(den, minw);
-            let safe = _mm256_blendv_ps(one, den, ok);
-            let base = _mm256_blendv_ps(v, _mm256_div_ps(num, safe), ok);
-            _mm256_storeu_ps(out.as_mut_ptr().add(x), base);
+            let base = _mm256_blendv_ps(v, _mm256_div_ps(num, den), ok);
+            // The gain's exponent (base 2), then fastmath's exp2 on the eight lanes (a fixed
+            // eight-lane loop: one vector of each operation).
+            let mut e = [0.0f32; 8];
+            _mm256_storeu_ps(e.as_mut_ptr(), _mm256_fmadd_ps(base, scale_v, offset_v));
+            for l in e.iter_mut() {
+                *l = fastmath::exp2_with::<Avx2>(*l);
+            }
+            // v - v is 0 for finite v, NaN for +-inf and NaN (no constants held for the test).
+            let finite = _mm256_cmp_ps::<_CMP_EQ_OQ>(_mm256_sub_ps(v, v), zero);
+            let g = _mm256_and_ps(_mm256_loadu_ps(e.as_ptr()), finite);
+            _mm256_storeu_ps(out.as_mut_ptr().add(x), g);
             x += 8;
         }
     }
-    slice_base_generic(
-        k,
-        slice,
-        &col_lo[x..w],
-        &col_w[x..w],
-        &log[x..w],
-        &mut out[x..w],
-    );
+    let (log, out) = (&log[x..w], &mut out[x..w]);
+    slice_base_generic(k, slice, &col_lo[x..w], &col_w[x..w], log, out);
+    gains_of_base(Isa::Avx2, scale, offset, log, out);
 }
 
 multiversion! {
@@ -546,33 +627,60 @@ multiversion! {
     }
 }
 
-multiversion! {
-    /// `gain = 10^((c - 1) base - c max_base)` (0 where `log` is not finite), in place.
-    fn gains_of_base(cm1: f32, offset: f32, log: &[f32], out: &mut [f32]) {
+multiversion_ops! {
+    /// `gain = 10^((c - 1) base - c max_base)` (0 where `log` is not finite), in place, as
+    /// `2^(scale base + offset)` with `scale` and `offset` the exponent's terms times
+    /// log2(10) (one multiply-add a lane).
+    fn gains_of_base<O>(scale: f32, offset: f32, log: &[f32], out: &mut [f32]) {
         for (o, &v) in out.iter_mut().zip(log) {
-            let g = fastmath::exp10(cm1 * *o - offset);
+            let g = fastmath::exp2_with::<O>(O::madd(scale, *o, offset));
             *o = if v.is_finite() { g } else { 0.0 };
         }
     }
 }
 
-/// The base of a row from its slice with `isa` (callers check [`slice_fits`] first).
-fn slice_base(
+/// The gains of a row from its slice with `isa` (callers check [`slice_fits`] first;
+/// `col_off[x]` is `col_lo[x] * k.gz2`; `exp2` is [`gains_of_base`]'s `(scale, offset)`).
+#[allow(clippy::too_many_arguments)]
+fn slice_gains(
     isa: Isa,
     k: &SliceK,
     slice: &[f32],
     col_lo: &[u32],
+    col_off: &[u32],
     col_w: &[f32],
+    exp2: (f32, f32),
     log: &[f32],
     out: &mut [f32],
 ) {
     #[cfg(target_arch = "x86_64")]
-    if isa == Isa::Avx2 && isa.is_supported() {
-        // SAFETY: the CPU has AVX2 (checked); the bounds are the caller's `slice_fits`.
-        unsafe { slice_base_avx2(k, slice, col_lo, col_w, log, out) };
+    if isa == Isa::Avx2 && isa.is_supported() && std::arch::is_x86_feature_detected!("fma") {
+        // SAFETY: the CPU has AVX2 and FMA (checked); the bounds are the caller's
+        // `slice_fits`.
+        unsafe { slice_gains_avx2(k, slice, col_lo, col_off, col_w, exp2, log, out) };
         return;
     }
-    slice_base_auto(isa, k, slice, col_lo, col_w, log, out)
+    // Only the AVX2 loop takes the column offsets.
+    let _ = col_off;
+    slice_base_auto(isa, k, slice, col_lo, col_w, log, out);
+    gains_of_base(isa, exp2.0, exp2.1, log, out);
+}
+
+multiversion! {
+    /// The splat cell of every sample of one row: value slot `row_off + col_off[k] + 2 z`,
+    /// the range coordinate clamped to [PAD, zmax] (NaN and -inf to PAD) and rounded to the
+    /// nearest cell (ties to even) by magic-number rounding (no float-to-int conversion);
+    /// `trash` where the sample is not finite. A plain lane loop: it vectorises.
+    #[allow(clippy::too_many_arguments)]
+    fn splat_cells(row: &[f32], col_off: &[u32], row_off: u32, lo: f32, inv_r: f32, zmax: f32, trash: u32, idx: &mut [u32]) {
+        for ((d, &v), &c) in idx.iter_mut().zip(row).zip(col_off) {
+            let z = (v - lo) * inv_r + PAD as f32;
+            let z = if z > PAD as f32 { z } else { PAD as f32 };
+            let z = if z < zmax { z } else { zmax };
+            let i = row_off + c + 2 * fastmath::round_small(z);
+            *d = if v.is_finite() { i } else { trash };
+        }
+    }
 }
 
 impl ToneMap for Durand {
@@ -593,8 +701,11 @@ impl ToneMap for Durand {
         self.lo = st.log_max - (nz - 1) as f32 * sr;
         self.lo = self.lo.max(st.log_min.min(st.log_max));
         self.gz = nz + 2 * PAD;
+        for (o, &x0) in self.col_off.iter_mut().zip(&self.col_lo) {
+            *o = x0 * (2 * self.gz) as u32;
+        }
         // Splat: one grid per thread over its sample rows (the renderer computed the samples
-        // at this operator's `splat_step`).
+        // at this operator's step).
         let step = input.step;
         let h = self.height;
         let sw = input.sample_width();
@@ -607,7 +718,7 @@ impl ToneMap for Durand {
         let (gx, gz, lo, inv_r) = (self.gx, self.gz, self.lo, self.inv_sigma_r);
         let zmax = (nz - 1 + PAD) as f32;
         let (col_near, row_near) = (&self.col_near_samp, &self.row_near);
-        if step != self.params.splat_step || col_near.len() < sw {
+        if step != self.step || col_near.len() < sw {
             self.empty = true;
             return;
         }
@@ -622,46 +733,37 @@ impl ToneMap for Durand {
                 rows: r0..((t + 1) * rows).min(sh),
             });
         }
+        // Every ISA computes the same cells (plain f32 operations, no fused multiply-add), so
+        // the splat takes the best one this CPU has: `ToneInput` carries no ISA.
+        let isa = Isa::detect();
+        let trash = self.trash as u32;
+        let col_off = &mut self.col_off_samp[..sw];
+        for (o, &cx) in col_off.iter_mut().zip(col_near) {
+            *o = cx * (2 * gz) as u32;
+        }
+        let col_off = &self.col_off_samp[..sw];
         bands::run(&mut jobs, self.threads, |job| {
             for sy in job.rows.clone() {
                 let yi = row_near[sy * step] as usize;
                 let row = &log[sy * sw..(sy + 1) * sw];
                 let idx = &mut job.idx[..sw];
-                // The cell of every sample, in a loop that vectorises: the range coordinate is
-                // clamped to [PAD, zmax] (NaN and -inf to PAD), then rounded to the nearest
-                // cell (ties to even) by magic-number rounding (no float-to-int conversion).
-                let base = (yi * gx) as u32;
-                for ((d, &v), &cx) in idx.iter_mut().zip(row).zip(&col_near[..sw]) {
-                    let z = (v - lo) * inv_r + PAD as f32;
-                    let z = if z > PAD as f32 { z } else { PAD as f32 };
-                    let z = if z < zmax { z } else { zmax };
-                    let zi = fastmath::round_small(z);
-                    let i = ((base + cx) * gz as u32 + zi) * 2;
-                    *d = if v.is_finite() { i } else { u32::MAX };
-                }
+                let row_off = (yi * gx * gz * 2) as u32;
+                splat_cells(isa, row, col_off, row_off, lo, inv_r, zmax, trash, idx);
                 // Neighbouring samples mostly fall into the same cell: add runs in registers
                 // and write a cell once per run (a read-modify-write per sample would chain
-                // every add through memory).
-                let (mut cell, mut sum, mut count) = (usize::MAX, 0.0f32, 0.0f32);
-                for (&i, &v) in idx.iter().zip(row) {
-                    if i == u32::MAX {
-                        continue;
-                    }
+                // every add through memory). Samples that take no part go to the trash slot.
+                let (mut cell, mut sum, mut start) = (trash as usize, 0.0f32, 0usize);
+                for (k, (&i, &v)) in idx.iter().zip(row).enumerate() {
                     let i = i as usize;
                     if i != cell {
-                        if cell != usize::MAX {
-                            job.grid[cell] += sum;
-                            job.grid[cell + 1] += count;
-                        }
-                        (cell, sum, count) = (i, 0.0, 0.0);
+                        job.grid[cell] += sum;
+                        job.grid[cell + 1] += (k - start) as f32;
+                        (cell, sum, start) = (i, 0.0, k);
                     }
                     sum += v;
-                    count += 1.0;
                 }
-                if cell != usize::MAX {
-                    job.grid[cell] += sum;
-                    job.grid[cell + 1] += count;
-                }
+                job.grid[cell] += sum;
+                job.grid[cell + 1] += (idx.len() - start) as f32;
             }
         });
         drop(jobs);
@@ -706,7 +808,7 @@ impl ToneMap for Durand {
     }
 
     fn sample_step(&self) -> usize {
-        self.params.splat_step
+        self.step
     }
 
     fn scratch_len(&self) -> usize {
@@ -738,7 +840,7 @@ impl ToneMap for Durand {
         }
         let n = self.gx * self.gz * 2;
         let slice = &mut scratch[..n];
-        self.slice_row(y, slice);
+        self.slice_row(isa, y, slice);
         let k = SliceK {
             gz2: self.gz * 2,
             lo: self.lo,
@@ -746,18 +848,20 @@ impl ToneMap for Durand {
             zmax: (self.gz - 1) as f32 - 1e-3,
         };
         let w = log_lum.len().min(out.len()).min(self.width);
-        let (col_lo, col_w, log, out) = (
+        let (col_lo, col_off, col_w, log, out) = (
             &self.col_lo[..w],
+            &self.col_off[..w],
             &self.col_w[..w],
             &log_lum[..w],
             &mut out[..w],
         );
-        if !slice_fits(&k, slice, col_lo) {
+        if !slice_fits(&k, slice, self.col_lo_max) {
             out.fill(0.0);
             return;
         }
-        slice_base(isa, &k, slice, col_lo, col_w, log, out);
-        gains_of_base(isa, cm1, offset, log, out);
+        let l2 = std::f32::consts::LOG2_10;
+        let exp2 = (cm1 * l2, -offset * l2);
+        slice_gains(isa, &k, slice, col_lo, col_off, col_w, exp2, log, out);
     }
 
     fn reset(&mut self) {
@@ -824,7 +928,12 @@ mod tests {
     /// A log10 luminance test image: a 2.5-decade step edge (a window in a dark room), a
     /// smooth gradient, fine texture of +-0.1 decade and a few black (excluded) pixels.
     fn scene(w: usize, h: usize) -> Vec<f32> {
-        let mut s = 99u32;
+        scene_with_noise(w, h, 99)
+    }
+
+    /// [`scene`] with the texture's generator started at `seed`.
+    fn scene_with_noise(w: usize, h: usize, seed: u32) -> Vec<f32> {
+        let mut s = seed;
         (0..w * h)
             .map(|i| {
                 let (x, y) = ((i % w) as f32, (i / w) as f32);
@@ -894,7 +1003,7 @@ mod tests {
         let log = scene(w, h);
         for step in [1, 2] {
             let params = DurandParams {
-                splat_step: step,
+                splat_step: Some(step),
                 ..DurandParams::default()
             };
             let mut d = Durand::new(w, h, 1, params).unwrap();
@@ -921,6 +1030,99 @@ mod tests {
             row[(0.55 * w as f32) as usize - 8],
         );
         assert!(inside - outside > 2.2, "{inside} {outside}");
+    }
+
+    /// The brute-force bilateral of [`bilateral_reference`] at one pixel.
+    fn bilateral_at(log: &[f32], w: usize, h: usize, sigma_s: f64, x: usize, y: usize) -> f64 {
+        let r = (3.0 * sigma_s).ceil() as usize;
+        let c = f64::from(log[y * w + x]);
+        let (mut num, mut den) = (0.0f64, 0.0f64);
+        for yy in y.saturating_sub(r)..(y + r + 1).min(h) {
+            let dy = yy as f64 - y as f64;
+            for xx in x.saturating_sub(r)..(x + r + 1).min(w) {
+                let v = log[yy * w + xx];
+                if !v.is_finite() {
+                    continue;
+                }
+                let (dx, dr) = (xx as f64 - x as f64, f64::from(v) - c);
+                let wt = (-(dx * dx + dy * dy) / (2.0 * sigma_s * sigma_s)
+                    - dr * dr / (2.0 * 0.4 * 0.4))
+                    .exp();
+                num += wt * f64::from(v);
+                den += wt;
+            }
+        }
+        num / den
+    }
+
+    #[test]
+    fn grid_bilateral_at_the_benchmark_size_is_close_to_the_brute_force_one() {
+        // 1320 x 736 (sigma 26.4 px), the brute force on every 24th pixel of every 24th row;
+        // the automatic splat step here is 4 (2 at 320x240).
+        let (w, h) = (1320, 736);
+        let auto = Durand::new(w, h, 1, DurandParams::default()).unwrap();
+        assert_eq!(auto.sample_step(), 4);
+        let small = Durand::new(320, 240, 1, DurandParams::default()).unwrap();
+        assert_eq!(small.sample_step(), 2);
+        let log = scene(w, h);
+        // The same scene with other noise: how much the base moves between two frames.
+        let other = scene_with_noise(w, h, 12345);
+        let sigma = f64::from(auto.sigma_spatial_px());
+        let at: Vec<(usize, usize)> = (5..h)
+            .step_by(24)
+            .flat_map(|y| (7..w).step_by(24).map(move |x| (x, y)))
+            .filter(|&(x, y)| log[y * w + x].is_finite())
+            .collect();
+        let want: Vec<f64> = at
+            .iter()
+            .map(|&(x, y)| bilateral_at(&log, w, h, sigma, x, y))
+            .collect();
+        let stats = |mut e: Vec<f64>| {
+            e.sort_by(f64::total_cmp);
+            (
+                e.iter().sum::<f64>() / e.len() as f64,
+                e[e.len() * 99 / 100],
+            )
+        };
+        for step in [1, 2, 4, 8] {
+            let params = DurandParams {
+                splat_step: Some(step),
+                ..DurandParams::default()
+            };
+            let mut d = Durand::new(w, h, 1, params).unwrap();
+            let bases = |d: &Durand, log: &[f32]| {
+                let mut row = vec![0.0f32; w];
+                let mut out = Vec::with_capacity(at.len());
+                let mut last = usize::MAX;
+                for &(x, y) in &at {
+                    if y != last {
+                        d.base_row(y, &log[y * w..(y + 1) * w], &mut row);
+                        last = y;
+                    }
+                    out.push(f64::from(row[x]));
+                }
+                out
+            };
+            analyse(&mut d, w, h, &other, None);
+            let b_other = bases(&d, &other);
+            analyse(&mut d, w, h, &log, None);
+            let b = bases(&d, &log);
+            let (mean, p99) = stats(b.iter().zip(&want).map(|(g, r)| (g - r).abs()).collect());
+            let (moved, moved99) =
+                stats(b.iter().zip(&b_other).map(|(g, o)| (g - o).abs()).collect());
+            println!(
+                "bilateral grid at 1320x736 (splat step {step}) vs brute force: mean |error| \
+                 {mean:.4} log10, p99 {p99:.4}; base moved by other noise: mean {moved:.4}, \
+                 p99 {moved99:.4}"
+            );
+            // Measured: mean 0.0049, p99 0.0173 (step 1); 0.0050, 0.0188 (2); 0.0053, 0.0211
+            // (4); 0.0065, 0.0281 (8). Moved: 0.0030 / 0.0032 / 0.0040 / 0.0064 mean.
+            assert!(mean < 0.01, "mean {mean}");
+            assert!(p99 < 0.04, "p99 {p99}");
+            if step <= 4 {
+                assert!(moved < 0.005, "moved {moved}");
+            }
+        }
     }
 
     #[test]
@@ -1022,7 +1224,16 @@ mod tests {
             }
         )
         .is_err());
-        assert!(Durand::new(10, 10, 1, DurandParams { splat_step: 0, ..p }).is_err());
+        assert!(Durand::new(
+            10,
+            10,
+            1,
+            DurandParams {
+                splat_step: Some(0),
+                ..p
+            }
+        )
+        .is_err());
         assert!(Durand::new(10, 10, 0, p).is_err());
         assert!(Durand::new(0, 10, 1, p).is_err());
     }
