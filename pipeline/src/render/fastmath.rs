@@ -49,7 +49,7 @@ pub(crate) fn log2_with<O: Ops>(x: f32) -> f32 {
 
 /// `log2(1 + t) / t` on [sqrt(1/2) - 1, sqrt(2) - 1], lowest power first (fitted as described
 /// at [`log2`]; the first is 1 / ln 2 to the fit's precision).
-const LOG2_P: [f32; 8] = [
+pub(crate) const LOG2_P: [f32; 8] = [
     1.442_694_9,
     -0.721_352_5,
     0.480_931_13,
@@ -89,16 +89,7 @@ pub(crate) fn exp2_with<O: Ops>(x: f32) -> f32 {
     let n = big - ROUND_MAGIC;
     // f in [-0.5, 0.5].
     let f = x - n;
-    // 2^f on [-0.5, 0.5]: a degree-5 polynomial fitted for the least maximum relative error
-    // (iteratively reweighted least squares toward the minimax fit): 2.2e-7 measured in f32.
-    const C: [f32; 6] = [
-        1.000_000_1,
-        0.693_146_94,
-        0.240_221_2,
-        0.055_507_123,
-        0.009_675_545,
-        0.001_327_673_8,
-    ];
+    const C: [f32; 6] = EXP2_C;
     let mut p = C[5];
     for k in (0..5).rev() {
         p = O::madd(p, f, C[k]);
@@ -109,6 +100,18 @@ pub(crate) fn exp2_with<O: Ops>(x: f32) -> f32 {
         .wrapping_add(127);
     p * f32::from_bits((e as u32) << 23)
 }
+
+/// `2^f` on [-0.5, 0.5], lowest power first: a degree-5 polynomial fitted for the least
+/// maximum relative error (iteratively reweighted least squares toward the minimax fit):
+/// 2.2e-7 measured in f32.
+pub(crate) const EXP2_C: [f32; 6] = [
+    1.000_000_1,
+    0.693_146_94,
+    0.240_221_2,
+    0.055_507_123,
+    0.009_675_545,
+    0.001_327_673_8,
+];
 
 /// 1.5 x 2^23: adding it to a float of magnitude below 2^22 rounds it to an integer (ties to
 /// even, the default rounding mode) held in the low mantissa bits.

@@ -22,8 +22,15 @@
 //!   gather per 8 values ([`super::encode`], AVX2) and a byte shuffle into interleaved RGB;
 //! - per block of 16 pixels, one test skips work no lane needs: `s-` when every lane is above
 //!   `t1` (1) or at/below `t0` (0), `s+` when no lane reaches `t2`, the Purkinje gain control
-//!   and the rod term when no lane's rods are visible. The skipped lanes get exactly the values the full
-//!   computation gives.
+//!   and the rod term when no lane's rods are above `t0`. The skipped lanes get exactly the
+//!   values the full computation gives;
+//! - the AVX2 copies run `avx2::block`, the same arithmetic written with intrinsics 8 lanes
+//!   (one vector) at a time after the block's skips are decided (default gain exponent; the
+//!   generic block otherwise): the generic block's 16-lane arrays did not fit the 16 vector
+//!   registers and LLVM's SLP vectoriser split many lane loops into odd-width pieces (78 ->
+//!   58 instructions per pixel in `mesopic bench`). Its dot products and `s-`-weighted sums
+//!   are fused multiply-adds, and a weight that the block's side makes exactly 1 is not
+//!   multiplied.
 
 // Lane loops index several fixed-size arrays by the lane (reads clearer than zips of five
 // iterators, and vectorises the same); comparisons are written negated on purpose where NaN
@@ -158,8 +165,9 @@ fn plus_lane<O: Ops>(s: &ScaleF32, x: f32) -> f32 {
 /// `s-` (Eq. 21) of a block: `z = w (a + b) / (a b)` with `a = x - t0`, `b = x - t1` (the two
 /// fractions of the exponent over one denominator) and `1 / (e^z + 1)`, both reciprocals by
 /// [`Ops::rcp`]. Skipped (exact 1 or 0) when every lane is above `t1` or at/below `t0`.
+/// Returns false when every lane is 0 by the second skip.
 #[inline(always)]
-fn minus_block<O: Ops>(s: &ScaleF32, x: &[f32; N], out: &mut [f32; N]) {
+fn minus_block<O: Ops>(s: &ScaleF32, x: &[f32; N], out: &mut [f32; N]) -> bool {
     // Boolean reductions (no counters: the test profile's overflow checks would keep a
     // counter from vectorising).
     let (mut all_hi, mut all_lo) = (true, true);
@@ -169,18 +177,20 @@ fn minus_block<O: Ops>(s: &ScaleF32, x: &[f32; N], out: &mut [f32; N]) {
     }
     if all_hi {
         *out = [1.0; N];
-        return;
+        return true;
     }
     if all_lo {
         *out = [0.0; N];
-        return;
+        return false;
     }
     let mut q = [0.0f32; N];
     let mut d = [0.0f32; N];
     for i in 0..N {
-        let inside = x[i] > s.t0 && x[i] < s.t1;
-        // Outside lanes are evaluated at the middle (exponent 0) and then replaced.
-        let xi = if inside { x[i] } else { s.t0 + 0.5 * s.w };
+        // Lanes outside (t0, t1) are evaluated where they are and replaced below: each step
+        // keeps them finite or sends them to a clamp (a b >= 0 there, so the reciprocal is
+        // of -MIN_POSITIVE; z = NaN or above 40 is held at 40, -inf at exp2's -126). No
+        // select of the argument: its lane masks made LLVM pack and unpack bool vectors.
+        let xi = x[i];
         let (a, b) = (xi - s.t0, xi - s.t1);
         q[i] = s.w * (a + b);
         // a > 0 > b: the product is negative; kept at least one normal away from 0 so that
@@ -204,10 +214,12 @@ fn minus_block<O: Ops>(s: &ScaleF32, x: &[f32; N], out: &mut [f32; N]) {
     }
     O::rcp(&mut e);
     for i in 0..N {
-        let inside = x[i] > s.t0 && x[i] < s.t1;
-        let v = if inside && q[i] < 40.0 { e[i] } else { 0.0 };
+        // One float select per condition (at/above t1 is taken by the last).
+        let v = if q[i] < 40.0 { e[i] } else { 0.0 };
+        let v = if x[i] > s.t0 { v } else { 0.0 };
         out[i] = if x[i] >= s.t1 { 1.0 } else { v };
     }
+    true
 }
 
 /// `s+` of a block; false when no lane reaches `t2` (all 1).
@@ -265,8 +277,8 @@ struct Terms {
     plus_active: bool,
     /// Whether the cone term is computed (false only in scotopic mode: then 0).
     cones: bool,
-    /// Whether some lane's rod `s-` is not 0 (else `p` and `rod_lum` are 0 and the rod term
-    /// is skipped).
+    /// Whether some lane's rods are above `t0` (else `s-` of R, `p` and `rod_lum` are 0 and
+    /// the rod term is skipped).
     rods: bool,
     smc: [f32; N],
     sp: [f32; N],
@@ -300,30 +312,34 @@ fn terms<O: Ops>(
         p: [[0.0; N]; 3],
     };
     if f.mode != Mode::Scotopic {
-        minus_block::<O>(&rd.cones, inp.y, &mut t.smc);
+        let _ = minus_block::<O>(&rd.cones, inp.y, &mut t.smc);
         if want_plus {
             t.plus_active = plus_block::<O>(&rd.cones, inp.y, &mut t.sp);
         }
     }
     if f.mode != Mode::Photopic {
-        minus_block::<O>(&rd.rods, inp.r, &mut t.smr);
-        let mut seen = false;
-        for &v in &t.smr {
-            seen |= v != 0.0;
-        }
+        // Some lane above t0 (else every lane's s- is exactly 0). Where every lane's taper
+        // underflows to 0 the rod term is still computed and multiplied by 0: it is finite,
+        // so it adds exactly 0.
+        let seen = minus_block::<O>(&rd.rods, inp.r, &mut t.smr);
         t.rods = seen;
         if let (true, Some(p)) = (seen, shared_p) {
             t.p = *p;
         } else if seen {
-            for ch in 0..3 {
-                let (ga, gk) = (rd.ga, rd.gk[ch]);
-                let p = &mut t.p[ch];
-                if f.sqrt {
+            // The exponent's test outside the channel loop, so that the loop unrolls.
+            if f.sqrt {
+                for ch in 0..3 {
+                    let (ga, gk) = (rd.ga, rd.gk[ch]);
+                    let p = &mut t.p[ch];
                     for i in 0..N {
                         p[i] = 1.0 + ga * c[ch][i] + gk * reff[i];
                     }
                     O::rsqrt(p);
-                } else {
+                }
+            } else {
+                for ch in 0..3 {
+                    let (ga, gk) = (rd.ga, rd.gk[ch]);
+                    let p = &mut t.p[ch];
                     for i in 0..N {
                         p[i] = fastmath::powf_with::<O>(
                             1.0 + ga * c[ch][i] + gk * reff[i],
@@ -347,6 +363,12 @@ fn terms<O: Ops>(
 /// `log` (the tone mapper's samples).
 #[inline(always)]
 pub(crate) fn block<O: Ops, const FULL: bool>(f: &Frame, inp: &BlockIn<'_>, o: &mut BlockOut) {
+    #[cfg(target_arch = "x86_64")]
+    if O::AVX2 && f.sqrt {
+        // SAFETY: `O::AVX2` holds only in the AVX2 + FMA copies, run after the CPU check.
+        unsafe { avx2::block::<FULL>(f, inp, o) };
+        return;
+    }
     let mut c = [[0.0f32; N]; 3];
     let mut reff = [0.0f32; N];
     let mut den = [0.0f32; N];
@@ -494,6 +516,425 @@ pub(crate) fn block<O: Ops, const FULL: bool>(f: &Frame, inp: &BlockIn<'_>, o: &
     }
 }
 
+/// [`block`] written with AVX2 and FMA intrinsics (the `Avx2` copies, default gain exponent):
+/// the skips decided on all [`N`] lanes, then the whole pixel computed 8 lanes (one vector)
+/// at a time, so that every intermediate stays in the 16 vector registers. The same
+/// arithmetic as the generic code in the same order (fused where written `fma`); the
+/// generic block spilled most of its 16-lane arrays and LLVM's SLP vectoriser split its
+/// lane loops into 8 + 4 + 2 + 1 + 1-wide pieces.
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use super::{fastmath, BlockIn, BlockOut, Frame, Mode, Rend, ScaleF32, N};
+
+    // The decisions read a block as two vectors.
+    const _: () = assert!(N == 16);
+    use std::arch::x86_64::*;
+
+    type F = __m256;
+
+    /// Where a block's lanes lie against a taper `(t0, t1)`.
+    #[derive(Clone, Copy, PartialEq, Eq)]
+    enum Side {
+        /// Every lane at or below `t0` (or NaN): `s-` is exactly 0.
+        Below,
+        /// Every lane at or above `t1`: exactly 1.
+        Above,
+        /// Some lane needs the taper.
+        Taper,
+    }
+
+    /// The [`Side`] of a block's `x` (two compares and lane-mask moves per vector).
+    #[inline(always)]
+    fn side(s: &ScaleF32, x: &[f32; N]) -> Side {
+        // SAFETY: loads at 0..8 and 8..16 of an N = 16 array (the caller: AVX2 copies).
+        unsafe {
+            let (x0, x1) = (
+                _mm256_loadu_ps(x.as_ptr()),
+                _mm256_loadu_ps(x.as_ptr().add(8)),
+            );
+            let (t0, t1) = (sp(s.t0), sp(s.t1));
+            let hi = _mm256_and_ps(
+                _mm256_cmp_ps::<_CMP_GE_OQ>(x0, t1),
+                _mm256_cmp_ps::<_CMP_GE_OQ>(x1, t1),
+            );
+            if _mm256_movemask_ps(hi) == 0xff {
+                return Side::Above;
+            }
+            // Above t0 (NaN is not).
+            let above = _mm256_or_ps(
+                _mm256_cmp_ps::<_CMP_GT_OQ>(x0, t0),
+                _mm256_cmp_ps::<_CMP_GT_OQ>(x1, t0),
+            );
+            if _mm256_movemask_ps(above) == 0 {
+                Side::Below
+            } else {
+                Side::Taper
+            }
+        }
+    }
+
+    /// Whether some lane of a block's `x` is at or above `t2`.
+    #[inline(always)]
+    fn any_plus(s: &ScaleF32, x: &[f32; N]) -> bool {
+        // SAFETY: as in `side`.
+        unsafe {
+            let t2 = sp(s.t2);
+            let ge = _mm256_or_ps(
+                _mm256_cmp_ps::<_CMP_GE_OQ>(_mm256_loadu_ps(x.as_ptr()), t2),
+                _mm256_cmp_ps::<_CMP_GE_OQ>(_mm256_loadu_ps(x.as_ptr().add(8)), t2),
+            );
+            _mm256_movemask_ps(ge) != 0
+        }
+    }
+
+    /// One rendering's block-wide decisions.
+    #[derive(Clone, Copy)]
+    struct Sides {
+        cones: Side,
+        rods: Side,
+        plus: bool,
+    }
+
+    impl Sides {
+        #[inline(always)]
+        fn of(f: &Frame, rd: &Rend, inp: &BlockIn<'_>, want_plus: bool) -> Sides {
+            let cones = f.mode != Mode::Scotopic;
+            Sides {
+                cones: if cones {
+                    side(&rd.cones, inp.y)
+                } else {
+                    Side::Below
+                },
+                rods: if f.mode != Mode::Photopic {
+                    side(&rd.rods, inp.r)
+                } else {
+                    Side::Below
+                },
+                plus: cones && want_plus && any_plus(&rd.cones, inp.y),
+            }
+        }
+        /// The rod term is computed where some lane is above the rods' `t0` (where every
+        /// lane's taper underflows to 0 it is finite and multiplied by 0: it adds exactly 0).
+        #[inline(always)]
+        fn rods_seen(&self) -> bool {
+            self.rods != Side::Below
+        }
+    }
+
+    // Every function below is inlined into `block` (called only from the AVX2 + FMA copies).
+    #[inline(always)]
+    unsafe fn sp(v: f32) -> F {
+        unsafe { _mm256_set1_ps(v) }
+    }
+
+    /// `1 / x`: the estimate and one Newton step (as `simd::Avx2::rcp`).
+    #[inline(always)]
+    unsafe fn rcp(v: F) -> F {
+        unsafe {
+            let r = _mm256_rcp_ps(v);
+            let e = _mm256_fnmadd_ps(v, r, sp(1.0));
+            _mm256_fmadd_ps(r, e, r)
+        }
+    }
+
+    /// `1 / sqrt(x)` (as `simd::Avx2::rsqrt`).
+    #[inline(always)]
+    unsafe fn rsqrt(x: F) -> F {
+        unsafe {
+            let v = _mm256_min_ps(x, sp(f32::MAX));
+            let y = _mm256_rsqrt_ps(v);
+            let h = _mm256_mul_ps(sp(0.5), v);
+            let t = _mm256_fnmadd_ps(_mm256_mul_ps(h, y), y, sp(1.5));
+            _mm256_mul_ps(y, t)
+        }
+    }
+
+    /// `fastmath::exp2_with` on 8 lanes.
+    #[inline(always)]
+    unsafe fn exp2(x: F) -> F {
+        unsafe {
+            // max/min return their second operand on NaN: NaN counts as -126.
+            let x = _mm256_min_ps(_mm256_max_ps(x, sp(-126.0)), sp(127.0));
+            let big = _mm256_add_ps(x, sp(fastmath::ROUND_MAGIC));
+            let n = _mm256_sub_ps(big, sp(fastmath::ROUND_MAGIC));
+            let f = _mm256_sub_ps(x, n);
+            let c = fastmath::EXP2_C;
+            let mut p = sp(c[5]);
+            for k in (0..5).rev() {
+                p = _mm256_fmadd_ps(p, f, sp(c[k]));
+            }
+            let e = _mm256_add_epi32(
+                _mm256_sub_epi32(
+                    _mm256_castps_si256(big),
+                    _mm256_set1_epi32(fastmath::ROUND_MAGIC_BITS),
+                ),
+                _mm256_set1_epi32(127),
+            );
+            _mm256_mul_ps(p, _mm256_castsi256_ps(_mm256_slli_epi32::<23>(e)))
+        }
+    }
+
+    /// `fastmath::log2_with` on 8 lanes (positive normal inputs).
+    #[inline(always)]
+    unsafe fn log2(x: F) -> F {
+        unsafe {
+            let bits = _mm256_castps_si256(x);
+            let e = _mm256_sub_epi32(
+                _mm256_and_si256(_mm256_srli_epi32::<23>(bits), _mm256_set1_epi32(0xff)),
+                _mm256_set1_epi32(127),
+            );
+            let m = _mm256_castsi256_ps(_mm256_or_si256(
+                _mm256_and_si256(bits, _mm256_set1_epi32(0x007f_ffff)),
+                _mm256_set1_epi32(0x3f80_0000),
+            ));
+            let big = _mm256_cmp_ps::<_CMP_GT_OQ>(m, sp(std::f32::consts::SQRT_2));
+            let m = _mm256_blendv_ps(m, _mm256_mul_ps(sp(0.5), m), big);
+            // big is all ones (-1) where the exponent grows by one.
+            let e = _mm256_sub_epi32(e, _mm256_castps_si256(big));
+            let t = _mm256_sub_ps(m, sp(1.0));
+            let c = fastmath::LOG2_P;
+            let mut p = sp(c[7]);
+            for k in (0..7).rev() {
+                p = _mm256_fmadd_ps(p, t, sp(c[k]));
+            }
+            _mm256_fmadd_ps(t, p, _mm256_cvtepi32_ps(e))
+        }
+    }
+
+    /// `s-` of one vector of a block on `side` (the generic `minus_block`'s arithmetic).
+    #[inline(always)]
+    unsafe fn minus(s: &ScaleF32, side: Side, x: F) -> F {
+        unsafe {
+            match side {
+                Side::Below => return _mm256_setzero_ps(),
+                Side::Above => return sp(1.0),
+                Side::Taper => {}
+            }
+            let a = _mm256_sub_ps(x, sp(s.t0));
+            let b = _mm256_sub_ps(x, sp(s.t1));
+            let q = _mm256_mul_ps(sp(s.w), _mm256_add_ps(a, b));
+            // min returns its second operand on NaN: -MIN_POSITIVE, as the select.
+            let d = rcp(_mm256_min_ps(_mm256_mul_ps(a, b), sp(-f32::MIN_POSITIVE)));
+            let z = _mm256_mul_ps(q, d);
+            let zc = _mm256_min_ps(z, sp(40.0));
+            let e = rcp(_mm256_add_ps(
+                exp2(_mm256_mul_ps(zc, sp(std::f32::consts::LOG2_E))),
+                sp(1.0),
+            ));
+            let v = _mm256_and_ps(_mm256_cmp_ps::<_CMP_LT_OQ>(z, sp(40.0)), e);
+            let v = _mm256_and_ps(_mm256_cmp_ps::<_CMP_GT_OQ>(x, sp(s.t0)), v);
+            _mm256_blendv_ps(v, sp(1.0), _mm256_cmp_ps::<_CMP_GE_OQ>(x, sp(s.t1)))
+        }
+    }
+
+    /// `s+` of one vector (1 when the block has no lane at or above `t2`).
+    #[inline(always)]
+    unsafe fn plus(s: &ScaleF32, active: bool, x: F) -> F {
+        unsafe {
+            if !active {
+                return sp(1.0);
+            }
+            let u = _mm256_mul_ps(_mm256_max_ps(x, sp(s.t2)), sp(s.inv_t2));
+            let base = _mm256_add_ps(_mm256_sub_ps(u, sp(1.0)), sp(s.c));
+            let pw = exp2(_mm256_mul_ps(sp(s.alpha1), log2(base)));
+            let v = _mm256_div_ps(_mm256_sub_ps(_mm256_add_ps(sp(1.0), pw), sp(s.c_pow)), u);
+            _mm256_blendv_ps(sp(1.0), v, _mm256_cmp_ps::<_CMP_GE_OQ>(x, sp(s.t2)))
+        }
+    }
+
+    /// `v s` for `s` an `s-` of a block on `side` (exactly `v` where `s` is 1).
+    #[inline(always)]
+    unsafe fn times(v: F, s: F, side: Side) -> F {
+        unsafe {
+            if side == Side::Above {
+                v
+            } else {
+                _mm256_mul_ps(v, s)
+            }
+        }
+    }
+
+    /// `v s + acc` for `s` an `s-` of a block on `side`, fused: `acc + v` where `s` is 1,
+    /// `acc` where the block is below the taper (`v` is then a rod term: 0 or finite).
+    #[inline(always)]
+    unsafe fn times_add(v: F, s: F, side: Side, acc: F) -> F {
+        unsafe {
+            match side {
+                Side::Above => _mm256_add_ps(acc, v),
+                Side::Below => acc,
+                Side::Taper => _mm256_fmadd_ps(v, s, acc),
+            }
+        }
+    }
+
+    /// Eq. 27's `p_c` (exponent -0.5).
+    #[inline(always)]
+    unsafe fn gain(rd: &Rend, c: &[F; 3], reff: F) -> [F; 3] {
+        unsafe {
+            let mut p = [_mm256_setzero_ps(); 3];
+            for ch in 0..3 {
+                let b = _mm256_fmadd_ps(sp(rd.ga), c[ch], sp(1.0));
+                p[ch] = rsqrt(_mm256_fmadd_ps(sp(rd.gk[ch]), reff, b));
+            }
+            p
+        }
+    }
+
+    /// `r_eff * (w . p)`.
+    #[inline(always)]
+    unsafe fn dot_r(w: &[f32; 3], p: &[F; 3], reff: F) -> F {
+        unsafe {
+            let d = _mm256_fmadd_ps(
+                sp(w[2]),
+                p[2],
+                _mm256_fmadd_ps(sp(w[1]), p[1], _mm256_mul_ps(sp(w[0]), p[0])),
+            );
+            _mm256_mul_ps(reff, d)
+        }
+    }
+
+    /// `w . (l, m, s)`.
+    #[inline(always)]
+    unsafe fn dot3(w: &[f32; 3], l: F, m: F, s: F) -> F {
+        unsafe {
+            _mm256_fmadd_ps(
+                sp(w[2]),
+                s,
+                _mm256_fmadd_ps(sp(w[1]), m, _mm256_mul_ps(sp(w[0]), l)),
+            )
+        }
+    }
+
+    /// [`super::block`] for one block (`f.sqrt`: the exponent -0.5).
+    ///
+    /// # Safety
+    /// The CPU must have AVX2 and FMA.
+    #[inline(always)]
+    pub(super) unsafe fn block<const FULL: bool>(f: &Frame, inp: &BlockIn<'_>, o: &mut BlockOut) {
+        let goal = Sides::of(f, &f.goal, inp, FULL);
+        let now = match (&f.now, FULL) {
+            (Some(rd), true) => Some((rd, Sides::of(f, rd, inp, true))),
+            _ => None,
+        };
+        let unmasked = super::no_mask(inp.mask);
+        let cones = f.mode != Mode::Scotopic;
+        // SAFETY (whole block): loads and stores at h * 8 .. h * 8 + 8 <= N of N-lane arrays;
+        // the intrinsics need AVX2 and FMA (the caller's contract).
+        unsafe {
+            let zero = _mm256_setzero_ps();
+            for h in 0..N / 8 {
+                let off = h * 8;
+                // (No closures: one might not be inlined into the target-feature copy.)
+                let (l, m, s, r, y) = (
+                    _mm256_loadu_ps(inp.l.as_ptr().add(off)),
+                    _mm256_loadu_ps(inp.m.as_ptr().add(off)),
+                    _mm256_loadu_ps(inp.s.as_ptr().add(off)),
+                    _mm256_loadu_ps(inp.r.as_ptr().add(off)),
+                    _mm256_loadu_ps(inp.y.as_ptr().add(off)),
+                );
+                // max returns its second operand on NaN: pos() of the generic code.
+                let c = [
+                    _mm256_max_ps(l, zero),
+                    _mm256_max_ps(m, zero),
+                    _mm256_max_ps(s, zero),
+                ];
+                let rr = _mm256_max_ps(r, zero);
+                let den = _mm256_min_ps(_mm256_fmadd_ps(rr, sp(f.inv_h), sp(1.0)), sp(f32::MAX));
+                let reff = _mm256_mul_ps(rr, rcp(den));
+                let ycc = if cones {
+                    dot3(&f.cones.y, l, m, s)
+                } else {
+                    zero
+                };
+                let smc = minus(&f.goal.cones, goal.cones, y);
+                let smr = minus(&f.goal.rods, goal.rods, r);
+                let spl = plus(&f.goal.cones, goal.plus, y);
+                let (p, rl) = if goal.rods_seen() {
+                    let p = gain(&f.goal, &c, reff);
+                    let rl = dot_r(&f.goal.kl, &p, reff);
+                    (p, rl)
+                } else {
+                    ([zero; 3], zero)
+                };
+                let keep = if unmasked {
+                    _mm256_castsi256_ps(_mm256_set1_epi32(-1))
+                } else {
+                    let b = _mm_loadl_epi64(inp.mask.as_ptr().add(off) as *const __m128i);
+                    let w = _mm256_cvtepu8_epi32(b);
+                    _mm256_castsi256_ps(_mm256_cmpeq_epi32(w, _mm256_setzero_si256()))
+                };
+                let lum = _mm256_and_ps(
+                    keep,
+                    times_add(rl, smr, goal.rods, times(ycc, smc, goal.cones)),
+                );
+                _mm256_storeu_ps(o.lum.as_mut_ptr().add(off), lum);
+                let valid = _mm256_and_ps(
+                    _mm256_cmp_ps::<_CMP_GE_OQ>(lum, sp(f32::MIN_POSITIVE)),
+                    _mm256_cmp_ps::<_CMP_LT_OQ>(lum, sp(f32::INFINITY)),
+                );
+                let lg = _mm256_mul_ps(
+                    log2(_mm256_max_ps(lum, sp(f32::MIN_POSITIVE))),
+                    sp(std::f32::consts::LOG10_2),
+                );
+                let log = _mm256_blendv_ps(sp(f32::NEG_INFINITY), lg, valid);
+                _mm256_storeu_ps(o.log.as_mut_ptr().add(off), log);
+                if !FULL {
+                    continue;
+                }
+                let cm = f.cones.m;
+                let k = f.goal.k;
+                for ch in 0..3 {
+                    let mut out = if cones {
+                        times(dot3(&cm[ch], l, m, s), smc, goal.cones)
+                    } else {
+                        zero
+                    };
+                    if goal.rods_seen() {
+                        out = times_add(dot_r(&k[ch], &p, reff), smr, goal.rods, out);
+                    }
+                    _mm256_storeu_ps(o.rgb[ch].as_mut_ptr().add(off), _mm256_and_ps(keep, out));
+                }
+                let visible = _mm256_cmp_ps::<_CMP_GT_OQ>(lum, zero);
+                let counted = _mm256_cmp_ps::<_CMP_GT_OQ>(log, sp(f32::NEG_INFINITY));
+                let (post, kappa) = match now {
+                    Some((rd, sn)) => {
+                        let smc_t = minus(&rd.cones, sn.cones, y);
+                        let smr_t = minus(&rd.rods, sn.rods, r);
+                        let sp_t = plus(&rd.cones, sn.plus, y);
+                        let rl_t = if !sn.rods_seen() {
+                            zero
+                        } else if f.share_gain && goal.rods_seen() {
+                            // Equal pupils: the same gain control and luminance row.
+                            rl
+                        } else {
+                            dot_r(&rd.kl, &gain(rd, &c, reff), reff)
+                        };
+                        let lum_t = times_add(rl_t, smr_t, sn.rods, times(ycc, smc_t, sn.cones));
+                        let num = _mm256_max_ps(lum_t, zero);
+                        // s+ is exactly 1 where the block has no lane at t2.
+                        let num = if sn.plus {
+                            _mm256_mul_ps(num, sp_t)
+                        } else {
+                            num
+                        };
+                        let inv = rcp(_mm256_max_ps(lum, sp(f32::MIN_POSITIVE)));
+                        let post = _mm256_and_ps(visible, _mm256_mul_ps(num, inv));
+                        let kappa = if goal.plus {
+                            _mm256_div_ps(post, spl)
+                        } else {
+                            post
+                        };
+                        (post, _mm256_and_ps(counted, kappa))
+                    }
+                    None => (_mm256_and_ps(visible, spl), _mm256_and_ps(counted, sp(1.0))),
+                };
+                _mm256_storeu_ps(o.post.as_mut_ptr().add(off), post);
+                _mm256_storeu_ps(o.kappa.as_mut_ptr().add(off), kappa);
+            }
+        }
+    }
+}
+
 /// One row's outputs of pass 2, all of the row's length.
 pub(crate) struct RowOut<'a> {
     pub(crate) rgb: [&'a mut [f32]; 3],
@@ -550,10 +991,12 @@ trait Store {
     fn store(&mut self, x: usize, n: usize, o: &BlockOut);
 }
 
-/// Pass 2's row outputs and counts.
+/// Pass 2's row outputs and counts (per lane over the row, summed at its end: a sum across
+/// the lanes of every block cost more instructions than the block's stores).
 struct FullStore<'a, 'b> {
     out: &'a mut RowOut<'b>,
-    acc: RowAcc,
+    visible: [u32; N],
+    kappa: [f32; N],
 }
 
 impl Store for FullStore<'_, '_> {
@@ -566,13 +1009,12 @@ impl Store for FullStore<'_, '_> {
         out.lum[x..x + n].copy_from_slice(&o.lum[..n]);
         out.log[x..x + n].copy_from_slice(&o.log[..n]);
         out.post[x..x + n].copy_from_slice(&o.post[..n]);
-        let (mut vis, mut ks) = (0u32, 0.0f32);
-        for i in 0..n {
-            vis = vis.wrapping_add(u32::from(o.log[i] > f32::NEG_INFINITY));
-            ks += o.kappa[i];
+        // Lanes past n are padding: masked, so not visible and of kappa 0.
+        for i in 0..N {
+            let vis = o.log[i] > f32::NEG_INFINITY;
+            self.visible[i] = self.visible[i].wrapping_add(u32::from(vis));
+            self.kappa[i] += o.kappa[i];
         }
-        self.acc.visible += u64::from(vis);
-        self.acc.kappa_sum += f64::from(ks);
     }
 }
 
@@ -611,18 +1053,15 @@ fn for_blocks<O: Ops, const FULL: bool, S: Store>(fr: &Frame, inp: RowIn<'_>, si
             }
         };
         let mask: &[u8; N] = inp.mask[x..x + N].try_into().expect("N lanes");
-        block::<O, FULL>(
-            fr,
-            &BlockIn {
-                l,
-                m,
-                s,
-                r,
-                y,
-                mask,
-            },
-            &mut o,
-        );
+        let bin = BlockIn {
+            l,
+            m,
+            s,
+            r,
+            y,
+            mask,
+        };
+        block::<O, FULL>(fr, &bin, &mut o);
         sink.store(x, N, &o);
         x += N;
     }
@@ -658,9 +1097,16 @@ fn for_blocks<O: Ops, const FULL: bool, S: Store>(fr: &Frame, inp: RowIn<'_>, si
 multiversion_ops! {
     /// Pass 2's kernel on one row (vector; see [`reference_row`]).
     fn full_row_simd<O>(fr: &Frame, inp: RowIn<'_>, out: &mut RowOut<'_>) -> RowAcc {
-        let mut sink = FullStore { out, acc: RowAcc::default() };
+        let mut sink = FullStore { out, visible: [0; N], kappa: [0.0; N] };
         for_blocks::<O, true, _>(fr, inp, &mut sink);
-        sink.acc
+        // A row has at most a few thousand pixels per lane's count; the lane sums of kappa
+        // (each over w / N values) lose under 1e-5 relative in f32.
+        let mut acc = RowAcc::default();
+        for i in 0..N {
+            acc.visible += u64::from(sink.visible[i]);
+            acc.kappa_sum += f64::from(sink.kappa[i]);
+        }
+        acc
     }
 }
 

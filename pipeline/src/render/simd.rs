@@ -34,6 +34,10 @@ pub(crate) trait Ops {
     /// `a b + c`, fused (one rounding) where the instruction set has a fused multiply-add
     /// (AVX2 copies with FMA, NEON), else a multiply and an add.
     fn madd(a: f32, b: f32, c: f32) -> f32;
+    /// Whether this is the AVX2 + FMA set (the render kernel then runs its hand-written
+    /// AVX2 block; only x86_64 has one).
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+    const AVX2: bool = false;
 }
 
 /// The baseline: exact division, [`fastmath::rsqrt`].
@@ -149,6 +153,7 @@ mod x86 {
 
 #[cfg(target_arch = "x86_64")]
 impl Ops for Avx2 {
+    const AVX2: bool = true;
     #[inline(always)]
     fn rcp(x: &mut [f32; N]) {
         // SAFETY: only the AVX2 copies of `multiversion_ops!` bodies use `Avx2`, and they run

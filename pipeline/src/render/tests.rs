@@ -866,6 +866,105 @@ fn vector_kernels_match_the_per_pixel_reference_on_random_inputs() {
 }
 
 #[test]
+fn vector_kernels_match_the_reference_at_the_ends_of_the_tapers() {
+    // Whole blocks (16 lanes) at the ends of the `s-` tapers, where the vector kernels' block
+    // skips decide: rods all just above t0 of both renderings (every lane's taper underflows
+    // to 0, so the rod term is computed and weighted by 0), at and below t0, just below t1, at
+    // and above t1, across the taper, with NaN and infinite lanes; the same for the cones'
+    // Y against the current rendering's cone thresholds.
+    let d = DisplayModel::new(DisplayParams::default()).unwrap();
+    let view = adapting_view();
+    let w = 16 * 14;
+    let r = Renderer::new(w, 1, DisplayParams::default(), RenderSettings::default()).unwrap();
+    let k = r.kernel(&view, d.reference_gains()).unwrap();
+    let fr = kernel::Frame::new(&k);
+    let now = k.now.expect("the viewer is adapting");
+    let (gr, nr, nc) = (k.goal.rods, now.rods, now.cones);
+    // Per block: the rod value of lane i (Y follows at 1 / 2.465 unless the block sets Y).
+    let lane = |b: usize, i: usize| -> (f32, Option<f32>) {
+        let u = i as f32 / 16.0;
+        match b {
+            0 => (gr.t0 * (1.0 + 1e-6 * (i as f32 + 1.0)), None),
+            1 => (nr.t0 * (1.0 + 1e-6 * (i as f32 + 1.0)), None),
+            2 => (gr.t0 * (1.0 - 0.01 * u), None),
+            3 => (nr.t1 * (1.0 - 1e-5 * (i as f32 + 1.0)), None),
+            4 => (nr.t1 * (1.0 + u), None),
+            5 => (gr.t0 + (nr.t1 - gr.t0) * u, None),
+            6 => ([f32::NAN, f32::INFINITY, 0.0, -1.0][i % 4], None),
+            7 => (
+                gr.t1 * (1.0 + u),
+                Some(nc.t0 * (1.0 + 1e-6 * (i as f32 + 1.0))),
+            ),
+            8 => (gr.t1, Some(nc.t0 * (1.0 - 0.01 * u))),
+            9 => (gr.t1, Some(nc.t1 * (1.0 - 1e-5 * (i as f32 + 1.0)))),
+            10 => (gr.t1, Some(nc.t0 + (nc.t1 - nc.t0) * u)),
+            11 => (gr.t1, Some([f32::NAN, f32::INFINITY, nc.t0, nc.t1][i % 4])),
+            12 => (nr.t0, Some(nc.t0)),
+            _ => (nr.t1, Some(nc.t1)),
+        }
+    };
+    let mut p: [Vec<f32>; 5] = std::array::from_fn(|_| vec![0.0; w]);
+    for x in 0..w {
+        let (rv, yv) = lane(x / 16, x % 16);
+        let y = yv.unwrap_or(rv / 2.465);
+        // L and M of a D65 grey of luminance y (Y = 0.689903 L + 0.348322 M), S likewise.
+        let s = y / (0.689903 * D65[0] + 0.348322 * D65[1]);
+        for c in 0..3 {
+            p[c][x] = D65[c] * s;
+        }
+        p[3][x] = rv;
+        p[4][x] = 0.689903 * p[0][x] + 0.348322 * p[1][x];
+    }
+    let mask = vec![0u8; w];
+    let inp = kernel::RowIn {
+        lmsry: [&p[0], &p[1], &p[2], &p[3], &p[4]],
+        mask: &mask,
+        yw: None,
+    };
+    let run = |isa: Isa| {
+        let mut b: [Vec<f32>; 6] = std::array::from_fn(|_| vec![0.0; w]);
+        let [r0, r1, r2, lum, log, post] = &mut b;
+        let acc = kernel::full_row(
+            isa,
+            &k,
+            &fr,
+            inp,
+            &mut kernel::RowOut {
+                rgb: [r0, r1, r2],
+                lum,
+                log,
+                post,
+            },
+        );
+        (b, acc)
+    };
+    let (want, want_acc) = run(Isa::Scalar);
+    for isa in Isa::all_supported().filter(|&i| i != Isa::Scalar) {
+        let (got, acc) = run(isa);
+        for x in 0..w {
+            let scale = 1e-7 * (p[4][x].abs() + p[3][x].abs()).max(1e-12);
+            for (q, name) in [(0, "r"), (1, "g"), (2, "b"), (3, "lum"), (5, "post")] {
+                let (g, e) = (got[q][x], want[q][x]);
+                let tol = 2e-4 * e.abs() + if q == 5 { 1e-6 } else { scale };
+                assert!(
+                    g == e || (g - e).abs() <= tol || (g.is_nan() && e.is_nan()),
+                    "{isa} block {} lane {} {name}: {g} vs {e}",
+                    x / 16,
+                    x % 16
+                );
+            }
+            let (g, e) = (got[4][x], want[4][x]);
+            assert!(
+                g == e || (g - e).abs() < 2e-4,
+                "{isa} px {x} log: {g} vs {e}"
+            );
+        }
+        assert_eq!(acc.visible, want_acc.visible, "{isa}");
+        assert!((acc.kappa_sum - want_acc.kappa_sum).abs() <= 1e-3 * want_acc.kappa_sum.max(1.0));
+    }
+}
+
+#[test]
 fn vector_finish_and_slice_match_their_references() {
     // The final step: codes equal the reference's (the table index is the same number).
     let w = 203;
