@@ -86,6 +86,8 @@ impl FusedRows {
 
     /// Runs the pass over a `height`-row frame in bands of `rows_per_band` rows (`counts` and
     /// `parts` lent for the same bands), writing interleaved RGB8 into `out`.
+    // Not inlined: once per frame, and `tools/bench/callgrind.sh` reports the pass by it.
+    #[inline(never)]
     #[allow(clippy::too_many_arguments)]
     pub(crate) fn run(
         &mut self,

@@ -506,7 +506,6 @@ impl Pipeline {
             self.settings.threads,
             out,
         );
-        drop(render);
         let fused_us = us(t);
 
         let t = timed.then(Instant::now);

@@ -10,7 +10,7 @@
 # frame: the one-off costs (filming the scene, building the pipeline, the warm-up, the
 # window filling) cancel. Stages, from the inclusive counts of:
 #   demosaic    Pipeline::push_exposure (Demosaicer::process + the window's swap)
-#   merge_lmsr  HdrMerger::merge_lmsr (or merge_lmsr_without_y, the pipeline's since the Y
+#   merge_lmsr  HdrMerger::run (under merge_lmsr_without_y, the pipeline's since the Y
 #               plane went)
 #   render      Renderer::render or render_with (both renderings, tone mapping, kappa, RGB8)
 #   stats+adapt Pipeline::render_inner minus merge_lmsr and render (the goal counter, the
@@ -91,7 +91,7 @@ demosaic=$(delta "Pipeline::push_exposure")
 inner=$(delta "Pipeline::render_inner")
 total=$(awk -v d="$demosaic" -v i="$inner" 'BEGIN { printf "%.0f", d + i }')
 if [[ -n "${TWO_PASS:-}" ]]; then
-    merge=$(delta "HdrMerger::merge_lmsr(_without_y)?")
+    merge=$(delta "HdrMerger::run")
     render=$(delta "Renderer::render(_with)?")
     stats=$(awk -v i="$inner" -v m="$merge" -v r="$render" 'BEGIN { printf "%.0f", i - m - r }')
     rows=("demosaic:$demosaic" "merge_lmsr:$merge" "statistics + adaptation:$stats"

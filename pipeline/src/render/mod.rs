@@ -18,7 +18,8 @@
 //! them:
 //!
 //! 1. on the tone mapper's samples (every `step`-th pixel of every `step`-th row, the step the
-//!    tone mapper asks for: Durand's `splat_step`, 2 by default, so a quarter of the pixels):
+//!    tone mapper asks for: Durand's `splat_step`, by default the largest that keeps 6.4
+//!    samples per spatial sigma, never below 2: 4 at 1320x736, 2 at 320x240):
 //!    the luminance at `l(inf)` (Algorithm 1), its log10 into a small sample plane, and the
 //!    statistics;
 //! 2. [`tonemap::ToneMap::analyse`] on the samples (Durand: splat into the bilateral grid,
@@ -33,6 +34,11 @@
 //! number, the same code): a quarter of the pixels' luminance costs less than writing and
 //! re-reading five frame-sized planes. The tone mapper's statistics (log-average, range) come
 //! from the samples only; `render/durand.rs` measures what the subsampling changes.
+//!
+//! Video frames after the first skip passes 1 and 2: the fused pass (`crate::fused`,
+//! [`Renderer::begin_rows`]) renders each row with the previous frame's analysis, keeps the
+//! row's samples (pass 1's numbers, bit for bit) and [`Renderer::end_rows`] analyses them for
+//! the next frame.
 //!
 //! Nothing is allocated per frame; with `threads = 1` rayon is never called.
 //!

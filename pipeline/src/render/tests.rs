@@ -1158,7 +1158,6 @@ fn fused_rows(
         stats.merge(&p.stats);
     }
     drop(parts);
-    drop(rows);
     (acc, stats)
 }
 
