@@ -195,14 +195,7 @@ impl GoalCounter {
                 ));
             }
         }
-        let (bc, br) = (cones.binner(), rods.binner());
-        if bc.zeros as usize + 1 != self.cone_len || br.zeros as usize + 1 != self.rod_len {
-            return Err(PipelineError::value(
-                "goal histogram",
-                "its bins changed since the goal counter was made",
-            ));
-        }
-        self.counts.iter_mut().for_each(|c| *c = 0);
+        let (bc, br) = self.zeroed_for(cones, rods)?;
         let band_px = self.rows_per_band * w;
         let mut jobs: heapless::Vec<Job, MAX_BANDS> = heapless::Vec::new();
         for (((((k, rb), mb), counts), row), _) in (0..)
@@ -282,6 +275,24 @@ impl CountBand<'_> {
 }
 
 impl GoalCounter {
+    /// The binners of `cones` and `rods`, checked against the bins the counter was made for,
+    /// with every count zeroed for a new frame.
+    fn zeroed_for(
+        &mut self,
+        cones: &GoalHistogram,
+        rods: &GoalHistogram,
+    ) -> Result<(Binner, Binner), PipelineError> {
+        let (bc, br) = (cones.binner(), rods.binner());
+        if bc.zeros as usize + 1 != self.cone_len || br.zeros as usize + 1 != self.rod_len {
+            return Err(PipelineError::value(
+                "goal histogram",
+                "its bins changed since the goal counter was made",
+            ));
+        }
+        self.counts.iter_mut().for_each(|c| *c = 0);
+        Ok((bc, br))
+    }
+
     /// Rows per band of [`GoalCounter::bands`] (a multiple of the sampling step).
     pub(crate) fn rows_per_band(&self) -> usize {
         self.rows_per_band
@@ -295,14 +306,7 @@ impl GoalCounter {
         cones: &GoalHistogram,
         rods: &GoalHistogram,
     ) -> Result<heapless::Vec<CountBand<'_>, MAX_BANDS>, PipelineError> {
-        let (bc, br) = (cones.binner(), rods.binner());
-        if bc.zeros as usize + 1 != self.cone_len || br.zeros as usize + 1 != self.rod_len {
-            return Err(PipelineError::value(
-                "goal histogram",
-                "its bins changed since the goal counter was made",
-            ));
-        }
-        self.counts.iter_mut().for_each(|c| *c = 0);
+        let (bc, br) = self.zeroed_for(cones, rods)?;
         let isa = self.isa;
         let mut out = heapless::Vec::new();
         for (counts, row) in self

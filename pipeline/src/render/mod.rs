@@ -336,6 +336,55 @@ impl BandBuf {
     }
 }
 
+impl BandBuf {
+    /// The middle of a row in both render orders: Algorithm 1 and kappa into the row
+    /// buffers, then the tone mapper's gains of row `yy`.
+    fn kernel_row(
+        &mut self,
+        isa: Isa,
+        k: &Kernel,
+        frame: &kernel::Frame,
+        tone: &dyn ToneMap,
+        yy: usize,
+        inp: kernel::RowIn<'_>,
+    ) -> kernel::RowAcc {
+        let [r0, r1, r2] = &mut self.rgb;
+        let acc = kernel::full_row(
+            isa,
+            k,
+            frame,
+            inp,
+            &mut kernel::RowOut {
+                rgb: [r0, r1, r2],
+                lum: &mut self.lum,
+                log: &mut self.log,
+                post: &mut self.post,
+            },
+        );
+        tone.gains_row(
+            isa,
+            yy,
+            &self.lum,
+            &self.log,
+            &mut self.tone,
+            &mut self.gains,
+        );
+        acc
+    }
+
+    /// The final step's inputs from the row buffers (after [`BandBuf::kernel_row`]), and
+    /// its scratch row.
+    fn finish_in<'a>(&'a mut self, mask: &'a [u8]) -> (kernel::FinishIn<'a>, &'a mut [f32]) {
+        let fin = kernel::FinishIn {
+            gains: &self.gains,
+            post: &self.post,
+            rgb: [&self.rgb[0], &self.rgb[1], &self.rgb[2]],
+            mask,
+        };
+        (fin, &mut self.lin)
+    }
+}
+
 /// One band of pass 1: its rows, its sample rows, its statistics.
 struct Pass1<'a> {
     rows: std::ops::Range<usize>,
@@ -777,32 +826,14 @@ impl Renderer {
                     mask: mrow,
                     yw,
                 };
-                let [r0, r1, r2] = &mut buf.rgb;
-                let acc = kernel::full_row(
-                    isa,
-                    &kernel,
-                    &frame,
-                    inp,
-                    &mut kernel::RowOut {
-                        rgb: [r0, r1, r2],
-                        lum: &mut buf.lum,
-                        log: &mut buf.log,
-                        post: &mut buf.post,
-                    },
-                );
+                let acc = buf.kernel_row(isa, &kernel, &frame, tone, yy, inp);
                 job.acc.visible += acc.visible;
                 job.acc.kappa_sum += acc.kappa_sum;
-                tone.gains_row(isa, yy, &buf.lum, &buf.log, &mut buf.tone, &mut buf.gains);
-                let fin_in = kernel::FinishIn {
-                    gains: &buf.gains,
-                    post: &buf.post,
-                    rgb: [&buf.rgb[0], &buf.rgb[1], &buf.rgb[2]],
-                    mask: mrow,
-                };
+                let (fin_in, lin) = buf.finish_in(mrow);
                 let o = (yy - y0) * 3 * w..(yy - y0 + 1) * 3 * w;
                 job.saturated += match &mut job.out {
                     OutBand::Rgb8(out) => {
-                        kernel::finish_rgb8(isa, &fin, fin_in, encoder, &mut buf.lin, &mut out[o])
+                        kernel::finish_rgb8(isa, &fin, fin_in, encoder, lin, &mut out[o])
                     }
                     OutBand::Linear(out) => kernel::finish_linear(isa, &fin, fin_in, &mut out[o]),
                 };
@@ -985,19 +1016,7 @@ impl RenderRows<'_> {
             mask,
             yw: Some(self.yw),
         };
-        let [r0, r1, r2] = &mut buf.rgb;
-        let acc = kernel::full_row(
-            isa,
-            &self.kernel,
-            &self.frame,
-            inp,
-            &mut kernel::RowOut {
-                rgb: [r0, r1, r2],
-                lum: &mut buf.lum,
-                log: &mut buf.log,
-                post: &mut buf.post,
-            },
-        );
+        let acc = buf.kernel_row(isa, &self.kernel, &self.frame, self.tone, yy, inp);
         band.acc.visible += acc.visible;
         band.acc.kappa_sum += acc.kappa_sum;
         if yy % self.step == 0 {
@@ -1006,16 +1025,8 @@ impl RenderRows<'_> {
             kernel::gather_every(isa, &buf.log, self.step, dst);
             kernel::row_stats(isa, dst, &mut band.stats);
         }
-        self.tone
-            .gains_row(isa, yy, &buf.lum, &buf.log, &mut buf.tone, &mut buf.gains);
-        let fin_in = kernel::FinishIn {
-            gains: &buf.gains,
-            post: &buf.post,
-            rgb: [&buf.rgb[0], &buf.rgb[1], &buf.rgb[2]],
-            mask,
-        };
-        band.saturated +=
-            kernel::finish_rgb8(isa, &self.fin, fin_in, self.encoder, &mut buf.lin, out);
+        let (fin_in, lin) = buf.finish_in(mask);
+        band.saturated += kernel::finish_rgb8(isa, &self.fin, fin_in, self.encoder, lin, out);
     }
 }
 
