@@ -943,7 +943,15 @@ fn vector_kernels_match_the_reference_at_the_ends_of_the_tapers() {
         let (got, acc) = run(isa);
         for x in 0..w {
             let scale = 1e-7 * (p[4][x].abs() + p[3][x].abs()).max(1e-12);
+            // A NaN or infinite input lane has no defined rendering (the merge never gives
+            // one): only its log must keep it out of the statistics, as the reference's does.
+            // Its values differ between instruction sets (an infinity through NEON's and
+            // x86's reciprocal estimates gives inf on one, NaN on the other).
+            let finite_input = p[3][x].is_finite() && p[4][x].is_finite();
             for (q, name) in [(0, "r"), (1, "g"), (2, "b"), (3, "lum"), (5, "post")] {
+                if !finite_input {
+                    continue;
+                }
                 let (g, e) = (got[q][x], want[q][x]);
                 let tol = 2e-4 * e.abs() + if q == 5 { 1e-6 } else { scale };
                 assert!(
