@@ -1,7 +1,8 @@
 //! Proves the demosaic stage allocates nothing per frame at the paper camera's size (1320 x
 //! 736): a counting global allocator around the system one, every method and denoiser with
 //! `threads = 1`, one warm-up frame, then exactly zero allocations over 20 `process` calls.
-//! With `threads = 2` (a rayon pool) allocations per frame are measured and printed only.
+//! With `threads = 2` (a rayon pool) allocations per frame are measured (over 5 calls) and
+//! printed only.
 //!
 //! The serial case counts the test's own thread only (`thread_allocations`), so the test
 //! harness's threads cannot disturb it; nothing is printed while counting (printing allocates).
@@ -16,11 +17,16 @@ use mesopic_tests::scenes::{
 #[global_allocator]
 static ALLOCATOR: CountingAllocator = CountingAllocator;
 
-/// Frames counted after the warm-up: the task's 20.
+/// Frames counted after the warm-up with one thread (asserted zero): the task's 20.
 const FRAMES: usize = 20;
+/// Frames counted with two threads (printed only, a per-frame figure): 5 give it to 0.2 of an
+/// allocation, and cost a quarter of 20 under qemu-user in CI (this test was the slowest there).
+const POOLED_FRAMES: usize = 5;
 
-/// Allocations over [`FRAMES`] `process` calls after one warm-up frame.
+/// Allocations over [`FRAMES`] (one thread) or [`POOLED_FRAMES`] `process` calls after one
+/// warm-up frame.
 fn allocations_over_frames(raw: &[u16], method: Method, denoise: Denoise, threads: usize) -> usize {
+    let frames = if threads == 1 { FRAMES } else { POOLED_FRAMES };
     let (w, h) = (CHART_WIDTH, CHART_HEIGHT);
     let view = MosaicView::new(raw, w, h, w, BIT_DEPTH, BLACK, WHITE).unwrap();
     let cfg = DemosaicConfig {
@@ -40,7 +46,7 @@ fn allocations_over_frames(raw: &[u16], method: Method, denoise: Denoise, thread
         allocations
     };
     let before = count();
-    for _ in 0..FRAMES {
+    for _ in 0..frames {
         d.process(&view, &mut out).unwrap();
     }
     let n = (count() - before) as usize;
@@ -73,8 +79,8 @@ fn process_allocates_nothing_per_frame_with_one_thread() {
     }
     for &(method, denoise, n) in &pooled {
         println!(
-            "threads 2, {method:?} {denoise:?}: {n} allocations in {FRAMES} frames ({:.1} per frame)",
-            n as f64 / FRAMES as f64
+            "threads 2, {method:?} {denoise:?}: {n} allocations in {POOLED_FRAMES} frames ({:.1} per frame)",
+            n as f64 / POOLED_FRAMES as f64
         );
     }
     for &(method, denoise, n) in &serial {

@@ -2,7 +2,7 @@
 //! is killed mid-stream and restarted; the run reports the loss, holds its last frame, reconnects
 //! with backoff when the camera answers again and finishes the frames it was asked for.
 //!
-//! Needs the `aravis` feature and `arv-fake-gv-camera-0.8` (Debian `aravis-tools`); `.ci/aravis.sh`
+//! Needs the `aravis` feature and `arv-fake-gv-camera-0.8` (Debian `aravis-tools`); `.ci/backends.sh`
 //! installs both and runs this test on x86_64. Aravis receives the stream on a packet socket, so
 //! the test runs as root (as CI does).
 #![cfg(feature = "aravis")]
