@@ -137,6 +137,12 @@ impl Frame {
             share_gain,
         }
     }
+
+    /// Whether the current rendering reuses the goal's gain control.
+    #[cfg(test)]
+    pub(crate) fn shares_gain(&self) -> bool {
+        self.share_gain
+    }
 }
 
 /// `max(v, 0)` with NaN to 0, as one vector max.

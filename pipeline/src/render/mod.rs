@@ -121,7 +121,9 @@ impl FromStr for ToneMapKind {
 /// The pupil that converts cd/m^2 to trolands for the Purkinje shift (model.md section 5).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Pupil {
-    /// Diameter from the adapting luminance `l_cones sqrt(rho)` of each rendering.
+    /// Diameter from the adapting luminance `l_cones sqrt(rho)` of the goal `l(inf)`, the
+    /// steady state for the scene in view; both renderings of a frame use it (the pupil
+    /// follows the light in seconds, the retina in minutes: docs/model.md, "Pupil").
     Model(PupilModel),
     /// A fixed diameter, mm.
     FixedDiameterMm(f64),
@@ -549,8 +551,11 @@ impl Renderer {
 
     fn kernel(&self, view: &View, gains: [f64; 3]) -> Result<Kernel, PipelineError> {
         let s = &self.settings;
+        // One pupil for both renderings: the one for the scene in view (the goal's adapting
+        // luminance). The pupil settles to a change of light within seconds, the neural
+        // adaptation `l(t)` takes minutes (docs/model.md, "Pupil").
+        let area = s.pupil.area_mm2(view.goal.cones, s.scaling.rho);
         let rendering = |t: &Thresholds| -> Result<Rendering, PipelineError> {
-            let area = s.pupil.area_mm2(t.cones, s.scaling.rho);
             Ok(Rendering {
                 cones: ScaleF32::new(&s.scaling, t.cones)?,
                 rods: ScaleF32::new(&s.scaling, t.rods)?,

@@ -769,7 +769,7 @@ fn vector_kernels_match_the_per_pixel_reference_on_random_inputs() {
         let settings = RenderSettings {
             mode,
             purkinje,
-            // A fixed pupil in some adapting cases: the renderings share the gain control.
+            // A fixed pupil in some cases (the other gain-control constants).
             pupil: if case % 6 == 1 {
                 Pupil::FixedDiameterMm(5.0)
             } else {
@@ -778,7 +778,14 @@ fn vector_kernels_match_the_per_pixel_reference_on_random_inputs() {
             ..RenderSettings::default()
         };
         let r = Renderer::new(w, 1, DisplayParams::default(), settings).unwrap();
-        let k = r.kernel(&View { now, goal }, d.reference_gains()).unwrap();
+        let mut k = r.kernel(&View { now, goal }, d.reference_gains()).unwrap();
+        // The renderer gives both renderings one pupil, so they share the gain control; every
+        // third adapting case gives the current rendering a pupil of its own by hand, so the
+        // kernels' unshared path is checked too.
+        if let (Some(n), 3) = (k.now.as_mut(), case % 6) {
+            let area = f64::from(n.purkinje.area) * 10f64.powf(f64::from(rng.unit()) - 0.5);
+            n.purkinje = PurkinjeF32::new(&purkinje, area).unwrap();
+        }
         let fr = kernel::Frame::new(&k);
         let inp = kernel::RowIn {
             lmsry: [
@@ -863,6 +870,34 @@ fn vector_kernels_match_the_per_pixel_reference_on_random_inputs() {
     }
     println!("vector kernels vs reference: worst relative error {worst:.2e} (hdr, lum, post)");
     assert!(checked > 0 || Isa::detect() == Isa::Scalar);
+}
+
+#[test]
+fn both_renderings_take_the_pupil_of_the_scene_in_view() {
+    // A light-adapted viewer who has just walked into the dark (goal thresholds 1000x below
+    // the current ones): the pupil is the one for the dark scene, wide open, in both
+    // renderings, not the small one of the state the retina is still in (docs/model.md,
+    // "Pupil").
+    let d = DisplayModel::new(DisplayParams::default()).unwrap();
+    let settings = RenderSettings::default();
+    let rho = settings.scaling.rho;
+    let r = Renderer::new(16, 1, DisplayParams::default(), settings).unwrap();
+    let goal = Thresholds {
+        cones: 1e-3,
+        rods: 1e-4,
+    };
+    let now = Thresholds {
+        cones: 1.0,
+        rods: 0.1,
+    };
+    let k = r.kernel(&View { now, goal }, d.reference_gains()).unwrap();
+    let n = k.now.expect("the viewer is adapting");
+    let want = Pupil::default().area_mm2(goal.cones, rho) as f32;
+    let retina = Pupil::default().area_mm2(now.cones, rho) as f32;
+    assert_eq!(k.goal.purkinje.area, want);
+    assert_eq!(n.purkinje.area, want);
+    assert!(want > 2.0 * retina, "{want} mm^2 vs {retina} mm^2");
+    assert!(kernel::Frame::new(&k).shares_gain());
 }
 
 #[test]
