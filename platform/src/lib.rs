@@ -18,9 +18,13 @@
 //!   auto-bracket controller.
 
 pub mod backends;
+// Scratch folders of the unit tests (the workspace's shared test helper).
 pub mod exposure_control;
 pub mod gpio;
 pub mod recording;
+#[cfg(test)]
+#[path = "../../tests/src/scratch.rs"]
+mod scratch;
 pub mod sink;
 pub mod source;
 pub mod virtual_camera;

@@ -16,44 +16,13 @@ use mesopic_platform::recording::{
     WriteFailureKind,
 };
 use mesopic_platform::{FrameFormat, FrameInfo, RawFrameBuf};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
 
-fn dir() -> PathBuf {
-    let d = std::env::temp_dir().join(format!("mesopic-crash-{}", std::process::id()));
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
-
-/// A test's own folder under [`dir`], removed with what it holds when the test ends (pass or
-/// fail: each run leaves ~36 MiB of clips otherwise), and the process's folder with it once
-/// the last test has removed its own.
-struct Scratch(PathBuf);
-
-impl Scratch {
-    fn new(name: &str) -> Scratch {
-        let d = dir().join(name);
-        std::fs::create_dir_all(&d).unwrap();
-        Scratch(d)
-    }
-}
-
-impl std::ops::Deref for Scratch {
-    type Target = Path;
-    fn deref(&self) -> &Path {
-        &self.0
-    }
-}
-
-impl Drop for Scratch {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
-        // Fails (and is meant to) while another test's folder is still there.
-        if let Some(parent) = self.0.parent() {
-            let _ = std::fs::remove_dir(parent);
-        }
-    }
-}
+// The shared scratch folders of the tests (one per test, removed when it passes).
+#[path = "../../tests/src/scratch.rs"]
+mod scratch;
+use scratch::scratch_dir;
 
 /// 128x64 frames: 16 KiB each, so that an open chunk of 150 frames outgrows the writer's
 /// 2 MiB buffer and part of it reaches the file before the chunk is closed (what a killed
@@ -235,7 +204,7 @@ fn finished_and_killed(d: &Path) -> (Vec<u8>, Vec<u8>, u64) {
 
 #[test]
 fn cuts_at_random_offsets_recover_exactly_the_whole_frames() {
-    let d = Scratch::new("cuts");
+    let d = scratch_dir("cuts");
     let (full, killed, durable) = finished_and_killed(&d);
     let lay = layout(&full);
     assert_eq!(lay.raw.len(), 310);
@@ -348,7 +317,7 @@ print(json.dumps({"seqs": seqs, "error": err}))
 
 #[test]
 fn the_python_reader_reads_the_whole_chunks_of_cut_and_killed_clips() {
-    let d = Scratch::new("python");
+    let d = scratch_dir("python");
     let (full, killed, _) = finished_and_killed(&d);
     let lay = layout(&full);
     let work = d.join("cut.mcap");
@@ -420,7 +389,7 @@ fn fsize_child_writes_until_the_limit() {
 
 #[test]
 fn a_file_size_limit_is_a_clear_error_and_leaves_a_valid_file() {
-    let d = Scratch::new("fsize");
+    let d = scratch_dir("fsize");
     let clip = d.join("limited.mcap");
     let _ = std::fs::remove_file(&clip);
     let exe = std::env::current_exe().unwrap();
@@ -492,7 +461,7 @@ fn a_full_device_is_a_disk_full_error() {
 
 #[test]
 fn closed_chunks_are_durable_and_synced_as_the_policy_says() {
-    let d = Scratch::new("policy");
+    let d = scratch_dir("policy");
     let path = d.join("p.mcap");
     let f = format();
     let opts = RecordingOptions {
@@ -540,7 +509,7 @@ fn closed_chunks_are_durable_and_synced_as_the_policy_says() {
 fn every_message_of_a_finished_clip_is_counted_per_channel() {
     // The writer's own chunk closing (by count, not by the MCAP crate's size limit) loses no
     // message of any channel: 310 frames, telemetry on every third.
-    let d = Scratch::new("topics");
+    let d = scratch_dir("topics");
     let (full, _, _) = finished_and_killed(&d);
     let path = d.join("full.mcap");
     std::fs::write(&path, &full).unwrap();
@@ -554,7 +523,7 @@ fn a_damaged_record_length_is_a_report_not_an_allocation() {
     // A message length of 2^62 inside a finished chunk (found by the clip_reader fuzz target:
     // the reader used to ask for that much memory and abort): the frames before it come
     // back, the damage is reported, nothing panics.
-    let d = Scratch::new("damaged");
+    let d = scratch_dir("damaged");
     let (full, _, _) = finished_and_killed(&d);
     let lay = layout(&full);
     let path = d.join("damaged.mcap");

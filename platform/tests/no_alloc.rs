@@ -11,6 +11,11 @@ use mesopic_platform::virtual_camera::scenario::Scenario;
 use mesopic_platform::virtual_camera::{VirtualCamera, VirtualCameraConfig};
 use mesopic_platform::{FrameInfo, FrameSource, RawFrameBuf};
 
+// The shared scratch folders of the tests (one per test, removed when it passes).
+#[path = "../../tests/src/scratch.rs"]
+mod scratch;
+use scratch::scratch_dir;
+
 #[global_allocator]
 static ALLOCATOR: CountingAllocator = CountingAllocator;
 
@@ -55,8 +60,7 @@ fn camera_and_reader_allocate_nothing_per_frame() {
     });
     assert_eq!(per_frame, 0.0, "virtual camera allocations per frame");
 
-    let d = std::env::temp_dir().join(format!("mesopic-noalloc-{}", std::process::id()));
-    std::fs::create_dir_all(&d).unwrap();
+    let d = scratch_dir("noalloc");
     let path = d.join("a.mcap");
     let mut w = ClipWriter::create(&path, cam.format(), &RecordingOptions::default()).unwrap();
     for _ in 0..30 {
@@ -95,8 +99,7 @@ fn the_clip_writer_allocates_nothing_per_frame_with_chunks_closing() {
         *v = (i * 37 % 4096) as u16;
     }
     let rgb: Vec<u8> = (0..3 * 80 * 45).map(|i| (i % 251) as u8).collect();
-    let d = std::env::temp_dir().join(format!("mesopic-noalloc-w-{}", std::process::id()));
-    std::fs::create_dir_all(&d).unwrap();
+    let d = scratch_dir("noalloc-w");
     let path = d.join("w.mcap");
     let opts = RecordingOptions {
         flush_every_frames: 10,
@@ -169,8 +172,7 @@ fn thousands_of_chunk_closes_allocate_only_the_chunk_index_doublings() {
     };
     let mut buf = RawFrameBuf::new(f);
     buf.data_mut().fill(500);
-    let d = std::env::temp_dir().join(format!("mesopic-noalloc-c-{}", std::process::id()));
-    std::fs::create_dir_all(&d).unwrap();
+    let d = scratch_dir("noalloc-c");
     let path = d.join("c.mcap");
     let opts = RecordingOptions {
         flush_every_frames: 1,

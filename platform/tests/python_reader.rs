@@ -8,10 +8,14 @@ use mesopic_platform::virtual_camera::{VirtualCamera, VirtualCameraConfig};
 use mesopic_platform::{FrameSource, RawFrameBuf};
 use std::process::Command;
 
+// The shared scratch folders of the tests (one per test, removed when it passes).
+#[path = "../../tests/src/scratch.rs"]
+mod scratch;
+use scratch::scratch_dir;
+
 #[test]
 fn the_python_mcap_reader_counts_channels_and_decodes_a_frame() {
-    let d = std::env::temp_dir().join(format!("mesopic-python-{}", std::process::id()));
-    std::fs::create_dir_all(&d).unwrap();
+    let d = scratch_dir("python");
     let clip = d.join("py.mcap");
     let mut cfg = VirtualCameraConfig::new(Scenario::Moonlight);
     cfg.width = 64;

@@ -13,12 +13,14 @@ use mesopic_platform::{
     BracketEntry, BracketSchedule, ErrorKind, FrameFormat, FrameInfo, FrameSource, RawFrameBuf,
 };
 use std::collections::BTreeMap;
-use std::path::PathBuf;
 
-fn dir() -> PathBuf {
-    let d = std::env::temp_dir().join(format!("mesopic-recording-{}", std::process::id()));
-    std::fs::create_dir_all(&d).unwrap();
-    d
+// The shared scratch folders of the tests (one per test, removed when it passes).
+#[path = "../../tests/src/scratch.rs"]
+mod scratch;
+use scratch::scratch_dir;
+
+fn dir() -> scratch::Scratch {
+    scratch_dir("recording")
 }
 
 fn format(w: usize, h: usize) -> FrameFormat {

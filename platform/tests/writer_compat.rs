@@ -19,12 +19,15 @@ use mesopic_platform::recording::{
 use mesopic_platform::{FrameFormat, FrameInfo, RawFrameBuf};
 use old_writer::OldWriter;
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
-fn dir() -> PathBuf {
-    let d = std::env::temp_dir().join(format!("mesopic-compat-{}", std::process::id()));
-    std::fs::create_dir_all(&d).unwrap();
-    d
+// The shared scratch folders of the tests (one per test, removed when it passes).
+#[path = "../../tests/src/scratch.rs"]
+mod scratch;
+use scratch::scratch_dir;
+
+fn dir() -> scratch::Scratch {
+    scratch_dir("compat")
 }
 
 const FRAMES: u64 = 47;

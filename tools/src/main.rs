@@ -5,8 +5,12 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 
 mod error;
+// Scratch folders of the unit tests, shared with the CLI tests.
 mod io;
 mod live;
+#[cfg(test)]
+#[path = "../../tests/src/scratch.rs"]
+mod scratch;
 mod setup;
 mod sinks;
 

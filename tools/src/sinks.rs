@@ -710,8 +710,7 @@ mod tests {
 
     #[test]
     fn png_frames_decode_to_the_same_pixels() {
-        let d = std::env::temp_dir().join(format!("mesopic-sinks-png-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&d);
+        let d = crate::scratch::scratch_dir("sinks-png");
         let (w, h) = (37, 11);
         let mut sink = PngDirSink::new(&d, w, h).unwrap();
         // Two frames: a smooth ramp (compressible) and a hashed noise (incompressible).
@@ -731,7 +730,6 @@ mod tests {
         }
         // The CRC-32 check value of the standard: "123456789" -> 0xCBF43926.
         assert_eq!(!crc_update(0xFFFF_FFFF, b"123456789"), 0xCBF4_3926);
-        let _ = std::fs::remove_dir_all(&d);
     }
 
     #[test]

@@ -7,9 +7,9 @@ mod common;
 use mesopic_pipeline::{CfaTile, FrameMeta};
 use mesopic_platform::recording::{ClipWriter, RecordingOptions};
 use mesopic_platform::{FrameFormat, FrameInfo, RawFrameBuf};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
-fn dir() -> PathBuf {
+fn dir() -> common::Scratch {
     common::scratch_dir("cli-clips")
 }
 

@@ -6,7 +6,7 @@ mod common;
 use common::mesopic as bin;
 use std::path::{Path, PathBuf};
 
-fn dir() -> PathBuf {
+fn dir() -> common::Scratch {
     common::scratch_dir("cli-demosaic")
 }
 

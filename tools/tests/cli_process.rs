@@ -11,10 +11,10 @@ use common::mesopic as bin;
 use mesopic_pipeline::{CfaTile, FrameMeta};
 use mesopic_platform::recording::{ClipWriter, RecordingOptions};
 use mesopic_platform::{FrameFormat, FrameInfo, RawFrameBuf};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 /// A fresh, empty scratch folder per test.
-fn dir(name: &str) -> PathBuf {
+fn dir(name: &str) -> common::Scratch {
     let d = common::scratch_dir(&format!("cli-process-{name}"));
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).unwrap();

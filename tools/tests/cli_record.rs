@@ -9,11 +9,11 @@ mod common;
 
 use common::{mesopic, run};
 use std::io::{BufRead, BufReader};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-fn dir(name: &str) -> PathBuf {
+fn dir(name: &str) -> common::Scratch {
     let d = common::scratch_dir(&format!("cli-record-{name}"));
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).unwrap();

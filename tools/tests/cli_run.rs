@@ -9,10 +9,10 @@
 mod common;
 
 use common::{mesopic, run};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 /// A fresh, empty scratch folder per test.
-fn dir(name: &str) -> PathBuf {
+fn dir(name: &str) -> common::Scratch {
     let d = common::scratch_dir(&format!("cli-run-{name}"));
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).unwrap();

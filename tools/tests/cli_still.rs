@@ -18,9 +18,9 @@ mod common;
 
 use mesopic_calibration::scene::{ChartLayout, Noise, Scene};
 use mesopic_calibration::{SimulatedSensor, Spectra};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
-fn dir() -> PathBuf {
+fn dir() -> common::Scratch {
     common::scratch_dir("cli-still")
 }
 
@@ -41,9 +41,13 @@ fn save_png(path: &Path, w: usize, h: usize, data: &[u16]) {
         .unwrap();
 }
 
-/// Writes the chart's bracket under `name` and returns the `--raw` arguments and the scene.
-fn chart_bracket(name: &str, white_cd_m2: f64, exposures: &[f64]) -> (Vec<String>, Scene) {
-    let d = dir();
+/// Writes the chart's bracket into `d` under `name` and returns the `--raw` arguments and the scene.
+fn chart_bracket(
+    d: &Path,
+    name: &str,
+    white_cd_m2: f64,
+    exposures: &[f64],
+) -> (Vec<String>, Scene) {
     let scene =
         Scene::colorchecker(&Spectra::builtin().d65, white_cd_m2, ChartLayout::default()).unwrap();
     let sensor = SimulatedSensor::default();
@@ -237,8 +241,8 @@ const NEUTRALS: std::ops::Range<usize> = 18..24;
 fn daylight_chart_renders_like_its_cones_only_rendering() {
     // A perfect white at 1000 cd/m^2 saturates the P sites in about 0.5 ms: three exposures
     // 2 stops apart cover the white (short) and the black patch (long).
-    let (raws, scene) = chart_bracket("day", 1000.0, &[1e-4, 4e-4, 1.6e-3]);
     let d = dir();
+    let (raws, scene) = chart_bracket(&d, "day", 1000.0, &[1e-4, 4e-4, 1.6e-3]);
     let full = render(&raws, &d.join("day-full.png"), &[]);
     let cones = render(&raws, &d.join("day-photopic.png"), &["--mode", "photopic"]);
     let (f, c) = (patch_xyz(&full, &scene), patch_xyz(&cones, &scene));
@@ -264,8 +268,8 @@ fn daylight_chart_renders_like_its_cones_only_rendering() {
 #[test]
 fn night_chart_loses_colour_and_turns_blue_green() {
     // 0.01 cd/m^2: the same chart needs exposures of seconds (about 370 e-/s in P for white).
-    let (raws, scene) = chart_bracket("night", 0.01, &[5.0, 20.0, 80.0]);
     let d = dir();
+    let (raws, scene) = chart_bracket(&d, "night", 0.01, &[5.0, 20.0, 80.0]);
     let full = render(&raws, &d.join("night-full.png"), &[]);
     let cones = render(
         &raws,
@@ -285,8 +289,8 @@ fn night_chart_loses_colour_and_turns_blue_green() {
 
 #[test]
 fn json_reports_the_adapted_state_of_the_scene() {
-    let (raws, _) = chart_bracket("json", 100.0, &[1e-3, 4e-3]);
     let d = dir();
+    let (raws, _) = chart_bracket(&d, "json", 100.0, &[1e-3, 4e-3]);
     let cal = calibration();
     let out = d.join("json.png");
     let mut args = vec![

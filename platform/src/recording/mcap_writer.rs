@@ -659,10 +659,11 @@ fn chunk_index_record(c: &ChunkIndex) -> Vec<u8> {
 mod tests {
     use super::*;
 
-    fn temp(name: &str) -> std::path::PathBuf {
-        let d = std::env::temp_dir().join(format!("mesopic-mcapout-{}", std::process::id()));
-        std::fs::create_dir_all(&d).unwrap();
-        d.join(name)
+    /// A scratch folder of the test (removed when it passes) and `name` in it.
+    fn temp(name: &str) -> (crate::scratch::Scratch, std::path::PathBuf) {
+        let d = crate::scratch::scratch_dir("mcapout");
+        let p = d.join(name);
+        (d, p)
     }
 
     /// Reads `bytes` with the `mcap` crate: (topic, sequence, log time, data) of every message,
@@ -700,7 +701,7 @@ mod tests {
 
     #[test]
     fn a_message_longer_than_the_buffer_goes_straight_through() {
-        let path = temp("long.mcap");
+        let (_dir, path) = temp("long.mcap");
         let file = File::create(&path).unwrap();
         let mut out = McapOut::create(file, "", "test", 16, 4).unwrap();
         let s = out.add_schema("s", "jsonschema", b"{}").unwrap();
@@ -728,7 +729,7 @@ mod tests {
 
     #[test]
     fn a_clip_with_no_message_is_valid_and_has_no_chunk() {
-        let path = temp("empty.mcap");
+        let (_dir, path) = temp("empty.mcap");
         let file = File::create(&path).unwrap();
         let mut out = McapOut::create(file, "", "test", 16, 4).unwrap();
         let s = out.add_schema("s", "jsonschema", b"{}").unwrap();
@@ -755,7 +756,8 @@ mod tests {
 
     #[test]
     fn too_many_channels_is_an_error_not_a_panic() {
-        let file = File::create(temp("many.mcap")).unwrap();
+        let (_dir, path) = temp("many.mcap");
+        let file = File::create(&path).unwrap();
         let mut out = McapOut::create(file, "", "test", 16, 4).unwrap();
         for i in 0..MAX_CHANNELS {
             out.add_channel(0, &format!("/{i}"), "json", &BTreeMap::new())

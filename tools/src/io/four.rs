@@ -98,8 +98,7 @@ mod tests {
 
     #[test]
     fn exr_keeps_f32_values_and_the_channel_order() {
-        let dir = std::env::temp_dir().join(format!("mesopic-four-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
+        let dir = crate::scratch::scratch_dir("four");
         let mut planes: Rgbp<f32> = Rgbp::new(3, 2);
         for (c, p) in planes.planes.iter_mut().enumerate() {
             for (i, v) in p.data_mut().iter_mut().enumerate() {

@@ -251,18 +251,17 @@ pub fn write_pgm(
 mod tests {
     use super::*;
 
-    fn tmp(name: &str, bytes: &[u8]) -> std::path::PathBuf {
-        let dir = std::env::temp_dir().join(format!("mesopic-raw-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
+    /// A file holding `bytes` in a scratch folder (removed when the guard drops).
+    fn tmp(name: &str, bytes: &[u8]) -> (crate::scratch::Scratch, std::path::PathBuf) {
+        let dir = crate::scratch::scratch_dir("raw");
         let p = dir.join(name);
         std::fs::write(&p, bytes).unwrap();
-        p
+        (dir, p)
     }
 
     #[test]
     fn pgm_round_trip_with_comments_and_both_sample_sizes() {
-        let dir = std::env::temp_dir().join(format!("mesopic-pgm-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
+        let dir = crate::scratch::scratch_dir("pgm");
         let data: Vec<u16> = (0..12).map(|i| i * 300).collect();
         let p = dir.join("a.pgm");
         write_pgm(&p, 4, 3, 4095, &data).unwrap();
@@ -272,7 +271,7 @@ mod tests {
             (4, 3, 12, 4095)
         );
         assert_eq!(r.data, data);
-        let p = tmp("c.pgm", b"P5\n# a comment\n2 1\n255\n\x07\xff");
+        let (_dir, p) = tmp("c.pgm", b"P5\n# a comment\n2 1\n255\n\x07\xff");
         let r = read_raw(&p).unwrap();
         assert_eq!((r.data, r.bit_depth), (vec![7, 255], 8));
     }
@@ -287,7 +286,7 @@ mod tests {
             ("x.png", b"\x89PNG\r\n\x1a\n\x00\x00", "corrupt"),
         ];
         for (name, bytes, want) in cases {
-            let e = read_raw(&tmp(name, bytes)).unwrap_err().to_string();
+            let e = read_raw(&tmp(name, bytes).1).unwrap_err().to_string();
             assert!(e.contains(name) && e.contains(want), "{name}: {e}");
         }
         let e = read_raw(Path::new("/nonexistent/raw.png"))
@@ -301,8 +300,7 @@ mod tests {
 
     #[test]
     fn three_channel_png_is_rejected() {
-        let dir = std::env::temp_dir().join(format!("mesopic-rgb-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
+        let dir = crate::scratch::scratch_dir("rgb");
         let p = dir.join("rgb.png");
         image::RgbImage::new(4, 4).save(&p).unwrap();
         let e = read_raw(&p).unwrap_err().to_string();

@@ -439,8 +439,7 @@ mod tests {
 
     #[test]
     fn a_file_framebuffer_holds_the_frame_top_left_cropped() {
-        let d = std::env::temp_dir().join(format!("mesopic-fb-{}", std::process::id()));
-        std::fs::create_dir_all(&d).unwrap();
+        let d = crate::scratch::scratch_dir("fb");
         let f = d.join("fb.raw");
         let _ = std::fs::remove_file(&f);
         // A 3x2 screen, a 4x1 frame: red, green, blue, white; the white column is cropped.
@@ -464,7 +463,6 @@ mod tests {
         s.finish().unwrap();
         drop(s);
         assert_eq!(&std::fs::read(&f).unwrap()[..3], [10, 20, 30]);
-        let _ = std::fs::remove_dir_all(&d);
     }
 
     #[test]

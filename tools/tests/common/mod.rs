@@ -3,8 +3,11 @@
 // Each test binary uses its own subset of these helpers.
 #![allow(dead_code)]
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
+
+#[path = "../../../tests/src/scratch.rs"]
+mod scratch;
 
 /// The `mesopic` binary under test. When the tests themselves run under an emulator (CI runs
 /// the aarch64 build under qemu-user, where a child process cannot exec a foreign binary by
@@ -33,12 +36,8 @@ pub fn run(args: &[&str]) -> (i32, String, String) {
     (out.status.code().unwrap_or(-1), stdout, stderr)
 }
 
-/// A scratch folder of this test process, `mesopic-<name>-<pid>` under the temp dir.
-pub fn scratch_dir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("mesopic-{name}-{}", std::process::id()));
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
+#[allow(unused_imports)] // Each test binary uses its own subset.
+pub use scratch::{scratch_dir, Scratch};
 
 /// ffprobe's view of a video's first stream: width, height, frames read, r_frame_rate, and
 /// pixel format with colour range (`yuv444p/pc`: full range; older ffmpeg says `yuvj420p` for
