@@ -549,6 +549,16 @@ impl Renderer {
         Ok(())
     }
 
+    /// The final step's per-frame constants: the mesopic dimming of the viewer's state and
+    /// the display's luminance row (for the gamut map).
+    fn finish_k(&self, view: &View) -> kernel::FinishK {
+        let s = &self.settings;
+        kernel::FinishK {
+            dim: s.mesopic_compression.factor(view.now.cones, s.scaling.rho) as f32,
+            yw: self.display.luminance_row(),
+        }
+    }
+
     fn kernel(&self, view: &View, gains: [f64; 3]) -> Result<Kernel, PipelineError> {
         let s = &self.settings;
         // One pupil for both renderings: the one for the scene in view (the goal's adapting
@@ -782,13 +792,7 @@ impl Renderer {
 
         // Pass 2, per row: Algorithm 1 and kappa, the tone mapper's gains, f_t, the gamut
         // mapping, the mask, the encoder.
-        let fin = kernel::FinishK {
-            dim: self
-                .settings
-                .mesopic_compression
-                .factor(view.now.cones, self.settings.scaling.rho) as f32,
-            yw: self.display.luminance_row(),
-        };
+        let fin = self.finish_k(view);
         let tone: &dyn ToneMap = &*self.tone;
         let encoder = &self.encoder;
         let mut jobs: heapless::Vec<Pass2<'_>, { bands::MAX_BANDS }> = heapless::Vec::new();
@@ -913,13 +917,7 @@ impl Renderer {
         }
         let kernel = self.kernel(view, gains)?;
         let frame = kernel::Frame::new(&kernel);
-        let fin = kernel::FinishK {
-            dim: self
-                .settings
-                .mesopic_compression
-                .factor(view.now.cones, self.settings.scaling.rho) as f32,
-            yw: self.display.luminance_row(),
-        };
+        let fin = self.finish_k(view);
         let mut parts = heapless::Vec::new();
         let mut rest: &mut [f32] = &mut self.samples;
         for (i, buf) in self.bufs.iter_mut().enumerate().take(h.div_ceil(rows)) {
