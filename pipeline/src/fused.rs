@@ -40,7 +40,7 @@ struct RowBuf {
 }
 
 /// The fused pass's buffers, made once: per band, one row of L, M, S, R and mask (17 bytes
-/// per pixel of a row) and the merge's 9 KiB chunk scratch.
+/// per pixel of a row) and the merge's 36 KiB chunk scratch.
 #[derive(Debug)]
 pub(crate) struct FusedRows {
     width: usize,

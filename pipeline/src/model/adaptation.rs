@@ -499,11 +499,36 @@ impl Binner {
     /// which the fast log does not handle, sit far below every class's working range: bin 0.
     #[inline(always)]
     pub fn index(&self, v: f32, saturated: bool) -> u32 {
-        // Every select on f32 and one conversion at the end: mixed integer and float selects
-        // kept LLVM from vectorising a loop over this. The left-out indices are small
-        // integers, exact in f32.
+        // Bits of +inf and of f32::MIN_POSITIVE. On the bits as i32, every class of value is
+        // one integer compare: > 0 and < INF are the positive finite values (subnormals
+        // included), INF is +inf; the rest (zeros, negatives with the sign bit, NaNs) are
+        // left out. Integer compares and selects gave the same bins as the f32 compares that
+        // were here before (test `the_bit_classes_give_the_f32_compares_bins`) in fewer
+        // vector instructions, and the log's input needs no select: every bit pattern
+        // clamped below at MIN_POSITIVE has a finite `log10_for_bins`.
+        const INF: i32 = 0x7f80_0000;
+        const MIN_POS: i32 = 0x0080_0000;
+        let (sat, zeros) = (self.saturated as i32, self.zeros as i32);
+        let b = v.to_bits() as i32;
+        let x = f32::from_bits(if b > MIN_POS { b } else { MIN_POS } as u32);
+        let pos = (log10_for_bins(x) - self.lo_log10) * self.inv_bin;
+        let pos = if pos > 0.0 { pos } else { 0.0 };
+        let pos = if pos < self.last { pos } else { self.last };
+        // SAFETY: `pos` is finite (a finite log of any bit pattern, clamped) and in
+        // [0, last], so it fits an i32. The checked `as` cast (saturating, NaN to 0) did not
+        // vectorise: LLVM expanded it to a scalar compare and convert per lane.
+        let i = unsafe { pos.to_int_unchecked::<i32>() };
+        let left_out = if b == INF { sat } else { zeros };
+        let i = if b > 0 && b < INF { i } else { left_out };
+        let i = if saturated { sat } else { i };
+        i as u32
+    }
+
+    /// [`Binner::index`] as it was written before (f32 compares and selects): the test
+    /// reference that the bit-class version gives the same bins.
+    #[cfg(test)]
+    pub(crate) fn index_f32_selects(&self, v: f32, saturated: bool) -> u32 {
         let (sat, zeros) = (self.saturated as f32, self.zeros as f32);
-        // NaN fails both compares.
         let ok = v > 0.0 && v < f32::INFINITY;
         let x = if v > f32::MIN_POSITIVE {
             v
@@ -517,10 +542,7 @@ impl Binner {
         let left_out = if v == f32::INFINITY { sat } else { zeros };
         let i = if ok { pos } else { left_out };
         let i = if saturated { sat } else { i };
-        // SAFETY: `i` is finite and in [0, last + 2] (every branch above is clamped or a small
-        // integer), so it fits an i32. The checked `as` cast (saturating, NaN to 0) did not
-        // vectorise: LLVM expanded it to a scalar compare and convert per lane.
-        unsafe { i.to_int_unchecked::<i32>() as u32 }
+        i as u32
     }
 }
 

@@ -9,8 +9,9 @@
 //!   statistic of the frame, and a quarter of a million samples place its densest window as
 //!   well as a million do (the error this causes is measured in the tests below and in
 //!   docs/perf.md);
-//! - computes the bin indices of a run of samples in a loop compiled for the CPU's vector unit
-//!   ([`Binner::index`] is branch-free), then increments the bins in a scalar loop, with the
+//! - computes the bin indices of a sampled row (with `Y = l L + m M` per sample when it
+//!   counts from L and M) in one loop compiled for the CPU's vector unit ([`Binner::index`]
+//!   is branch-free), then increments the bins in a scalar loop, with the
 //!   saturated and the zero pixels counted in two extra bins so that loop has no branch either,
 //!   alternating between two copies of each histogram;
 //! - splits the frame into row bands, each with its own counts, run on the caller's rayon pool
@@ -33,11 +34,6 @@ use crate::radiance::bands::{self, MAX_BANDS};
 /// small bright objects of a few pixels that the full count sees.
 pub const SAMPLE_STEP: usize = 2;
 
-/// Samples whose indices are computed in one vector loop before they are counted. Why 64:
-/// four AVX2-wide blocks of 16, small enough that the two index arrays stay in registers and
-/// L1, long enough to amortise the loop's setup.
-const RUN: usize = 64;
-
 /// Counts the goal histograms of whole frames (see the module docs).
 #[derive(Debug)]
 pub struct GoalCounter {
@@ -51,30 +47,37 @@ pub struct GoalCounter {
     counts: Vec<u32>,
     cone_len: usize,
     rod_len: usize,
-    /// Per band, one row of Y computed from L and M ([`GoalCounter::count_lm`]).
-    y_rows: Vec<f32>,
+    /// Per band, the cones' and the rods' bin indices of one sampled row
+    /// (`2 * samples_per_row(width)`).
+    idx_rows: Vec<u32>,
+}
+
+/// The samples of a `width`-pixel row (every `SAMPLE_STEP`-th pixel from the first).
+fn samples_per_row(width: usize) -> usize {
+    width.div_ceil(SAMPLE_STEP)
 }
 
 /// Where the cones' values of a band come from.
+#[derive(Clone, Copy)]
 enum YBand<'a> {
     /// A luminance plane's rows.
     Plane(&'a [f32]),
-    /// `Y = l L + m M` from the L and M planes' rows, one row at a time into `row`.
+    /// `Y = l L + m M` from the L and M planes' rows, computed per sample.
     Lm {
         l: &'a [f32],
         m: &'a [f32],
         weights: PhotopicWeights,
-        row: &'a mut [f32],
     },
 }
 
-/// One band's work: its rows of the three planes and its counts.
+/// One band's work: its rows of the three planes, its counts and its index scratch.
 struct Job<'a> {
     y: YBand<'a>,
     r: &'a [f32],
     mask: &'a [u8],
     cones: &'a mut [u32],
     rods: &'a mut [u32],
+    idx: &'a mut [u32],
 }
 
 impl GoalCounter {
@@ -110,7 +113,7 @@ impl GoalCounter {
             counts: vec![0; n_bands * 2 * (cone_len + rod_len)],
             cone_len,
             rod_len,
-            y_rows: vec![0.0; n_bands * width],
+            idx_rows: vec![0; n_bands * 2 * samples_per_row(width)],
         })
     }
 
@@ -198,11 +201,11 @@ impl GoalCounter {
         let (bc, br) = self.zeroed_for(cones, rods)?;
         let band_px = self.rows_per_band * w;
         let mut jobs: heapless::Vec<Job, MAX_BANDS> = heapless::Vec::new();
-        for (((((k, rb), mb), counts), row), _) in (0..)
+        for (((((k, rb), mb), counts), idx), _) in (0..)
             .zip(r.data().chunks(band_px))
             .zip(mask.data().chunks(band_px))
             .zip(self.counts.chunks_mut(2 * (self.cone_len + self.rod_len)))
-            .zip(self.y_rows.chunks_mut(w))
+            .zip(self.idx_rows.chunks_mut(2 * samples_per_row(w)))
             .zip(0..MAX_BANDS)
         {
             let (cones, rods) = counts.split_at_mut(2 * self.cone_len);
@@ -213,7 +216,6 @@ impl GoalCounter {
                     l: &l.data()[band.clone()],
                     m: &m.data()[band],
                     weights: *weights,
-                    row,
                 },
                 (None, None) => unreachable!("checked above"),
             };
@@ -224,6 +226,7 @@ impl GoalCounter {
                 mask: mb,
                 cones,
                 rods,
+                idx,
             });
         }
         let isa = self.isa;
@@ -241,7 +244,7 @@ impl GoalCounter {
 pub(crate) struct CountBand<'a> {
     cones: &'a mut [u32],
     rods: &'a mut [u32],
-    row: &'a mut [f32],
+    idx: &'a mut [u32],
     bc: Binner,
     br: Binner,
     isa: Isa,
@@ -265,11 +268,16 @@ impl CountBand<'_> {
         if y % SAMPLE_STEP != 0 {
             return;
         }
-        for ((yv, &lv), &mv) in self.row.iter_mut().zip(l).zip(m) {
-            *yv = weights.l * lv + weights.m * mv;
-        }
         count_row(
-            self.isa, self.row, r, mask, self.bc, self.br, self.cones, self.rods,
+            self.isa,
+            YBand::Lm { l, m, weights },
+            r,
+            mask,
+            self.bc,
+            self.br,
+            self.cones,
+            self.rods,
+            self.idx,
         );
     }
 }
@@ -309,17 +317,17 @@ impl GoalCounter {
         let (bc, br) = self.zeroed_for(cones, rods)?;
         let isa = self.isa;
         let mut out = heapless::Vec::new();
-        for (counts, row) in self
+        for (counts, idx) in self
             .counts
             .chunks_mut(2 * (self.cone_len + self.rod_len))
-            .zip(self.y_rows.chunks_mut(self.width))
+            .zip(self.idx_rows.chunks_mut(2 * samples_per_row(self.width)))
         {
             let (cones, rods) = counts.split_at_mut(2 * self.cone_len);
             // Cannot fail: `new` made at most `MAX_BANDS` bands.
             let _ = out.push(CountBand {
                 cones,
                 rods,
-                row,
+                idx,
                 bc,
                 br,
                 isa,
@@ -354,114 +362,142 @@ fn count_band(isa: Isa, width: usize, job: &mut Job, bc: Binner, br: Binner) {
     let row_step = SAMPLE_STEP * width;
     let mut start = 0;
     while start < job.r.len() {
-        let (r, m) = (
-            &job.r[start..start + width],
-            &job.mask[start..start + width],
-        );
-        let y: &[f32] = match &mut job.y {
-            YBand::Plane(y) => &y[start..start + width],
-            YBand::Lm { l, m, weights, row } => {
-                // The whole row (a plain loop the compiler vectorises), every other value used.
-                let (l, m) = (&l[start..start + width], &m[start..start + width]);
-                for ((y, &lv), &mv) in row.iter_mut().zip(l).zip(m) {
-                    *y = weights.l * lv + weights.m * mv;
-                }
-                row
-            }
+        let row = start..start + width;
+        let y = match job.y {
+            YBand::Plane(y) => YBand::Plane(&y[row.clone()]),
+            YBand::Lm { l, m, weights } => YBand::Lm {
+                l: &l[row.clone()],
+                m: &m[row.clone()],
+                weights,
+            },
         };
-        count_row(isa, y, r, m, bc, br, job.cones, job.rods);
+        let (r, m) = (&job.r[row.clone()], &job.mask[row]);
+        count_row(isa, y, r, m, bc, br, job.cones, job.rods, job.idx);
         start += row_step;
     }
 }
 
 /// Counts the samples of one sampled row (`y`, `r`, `mask` of one row): every
-/// `SAMPLE_STEP`-th pixel from the first.
+/// `SAMPLE_STEP`-th pixel from the first. `idx` is scratch for the row's indices (at least
+/// `2 * samples_per_row(width)`); `cones` and `rods` are two copies each of the classes'
+/// `zeros + 1` counts.
 #[allow(clippy::too_many_arguments)]
 fn count_row(
     isa: Isa,
-    y: &[f32],
+    y: YBand<'_>,
     r: &[f32],
     m: &[u8],
     bc: Binner,
     br: Binner,
     cones: &mut [u32],
     rods: &mut [u32],
+    idx: &mut [u32],
 ) {
-    let width = y.len();
-    let mut ic = [0u32; RUN];
-    let mut ir = [0u32; RUN];
-    // Runs of RUN samples, i.e. RUN * SAMPLE_STEP pixels; the last run may be short.
-    for x0 in (0..width).step_by(RUN * SAMPLE_STEP) {
-        let x1 = (x0 + RUN * SAMPLE_STEP).min(width);
-        let n = (x1 - x0).div_ceil(SAMPLE_STEP);
-        if n == RUN {
-            indices(
-                isa,
-                &y[x0..x1],
-                &r[x0..x1],
-                &m[x0..x1],
-                bc,
-                br,
-                &mut ic,
-                &mut ir,
-            );
-        } else {
-            for k in 0..n {
-                let x = x0 + k * SAMPLE_STEP;
-                ic[k] = bc.index(y[x], m[x] != 0);
-                ir[k] = br.index(r[x], m[x] != 0);
-            }
-        }
-        // Two copies of each histogram, even samples into the first, odd into the second:
-        // neighbouring samples often fall into the same bin, and two increments of one
-        // counter in a row wait for each other's store; alternating copies halves that.
-        let (c0, c1) = cones.split_at_mut(cones.len() / 2);
-        let (r0, r1) = rods.split_at_mut(rods.len() / 2);
-        for k in (0..n & !1).step_by(2) {
-            c0[ic[k] as usize] += 1;
-            c1[ic[k + 1] as usize] += 1;
-            r0[ir[k] as usize] += 1;
-            r1[ir[k + 1] as usize] += 1;
-        }
-        if n % 2 == 1 {
-            c0[ic[n - 1] as usize] += 1;
-            r0[ir[n - 1] as usize] += 1;
-        }
+    let n = samples_per_row(r.len());
+    let (ic, ir) = idx[..2 * n].split_at_mut(n);
+    // The whole row's indices in one vector loop (one loop setup and one scalar tail per row;
+    // runs of 64 samples had paid both per run, and the tail was 8 of every 64 samples).
+    indices(isa, y, r, m, bc, br, ic, ir);
+    // Two copies of each histogram, even samples into the first, odd into the second:
+    // neighbouring samples often fall into the same bin, and two increments of one counter in
+    // a row wait for each other's store; alternating copies halves that.
+    let (c0, c1) = cones.split_at_mut(cones.len() / 2);
+    let (r0, r1) = rods.split_at_mut(rods.len() / 2);
+    assert!(
+        c0.len() == bc.zeros as usize + 1
+            && c1.len() == c0.len()
+            && r0.len() == br.zeros as usize + 1
+            && r1.len() == r0.len()
+    );
+    let bump = |h: &mut [u32], i: u32| {
+        debug_assert!((i as usize) < h.len());
+        // SAFETY: `indices` clamps every index to at most the binner's `zeros`, and each copy
+        // holds `zeros + 1` counts (asserted above). Unchecked: the four bounds checks per
+        // pair of samples were half of this loop's instructions.
+        unsafe { *h.get_unchecked_mut(i as usize) += 1 };
+    };
+    let (pc, pr) = (ic.chunks_exact(2), ir.chunks_exact(2));
+    let (tc, tr) = (pc.remainder(), pr.remainder());
+    for (c, r) in pc.zip(pr) {
+        bump(c0, c[0]);
+        bump(c1, c[1]);
+        bump(r0, r[0]);
+        bump(r1, r[1]);
+    }
+    if let (Some(&c), Some(&r)) = (tc.first(), tr.first()) {
+        bump(c0, c);
+        bump(r0, r);
     }
 }
 
-/// The bin indices of `RUN` samples (every `SAMPLE_STEP`-th value of `RUN * SAMPLE_STEP`),
-/// compiled for `isa`.
+/// The bin indices of the samples of one row (every `SAMPLE_STEP`-th value), each clamped to
+/// its binner's `zeros` (which [`Binner::index`] never exceeds; the clamp makes the unchecked
+/// increments of `count_row` safe whatever the float arithmetic does). Compiled for `isa`.
 #[allow(clippy::too_many_arguments)]
 fn indices(
     isa: Isa,
-    y: &[f32],
+    y: YBand<'_>,
     r: &[f32],
     m: &[u8],
     bc: Binner,
     br: Binner,
-    ic: &mut [u32; RUN],
-    ir: &mut [u32; RUN],
+    ic: &mut [u32],
+    ir: &mut [u32],
 ) {
     #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
     fn body(
-        y: &[f32],
+        y: YBand<'_>,
         r: &[f32],
         m: &[u8],
         bc: Binner,
         br: Binner,
-        ic: &mut [u32; RUN],
-        ir: &mut [u32; RUN],
+        ic: &mut [u32],
+        ir: &mut [u32],
     ) {
-        let (y, r, m) = (
-            &y[..RUN * SAMPLE_STEP],
-            &r[..RUN * SAMPLE_STEP],
-            &m[..RUN * SAMPLE_STEP],
-        );
-        for k in 0..RUN {
-            let sat = m[k * SAMPLE_STEP] != 0;
-            ic[k] = bc.index(y[k * SAMPLE_STEP], sat);
-            ir[k] = br.index(r[k * SAMPLE_STEP], sat);
+        let (zc, zr) = (bc.zeros, br.zeros);
+        let n = ic.len().min(ir.len());
+        // The samples of the row's pixel pairs, in plain indexed loops over slices of exactly
+        // `SAMPLE_STEP * pairs` values: no bounds check is left, so they vectorise (the stride-2
+        // loads become loads and shuffles). An odd last pixel is one more sample.
+        let pairs = (r.len().min(m.len()) / SAMPLE_STEP).min(n);
+        let w = SAMPLE_STEP * pairs;
+        let odd = n > pairs && r.len().min(m.len()) > w;
+        let (rr, mk) = (&r[..w], &m[..w]);
+        let (icp, irp) = (&mut ic[..pairs], &mut ir[..pairs]);
+        match y {
+            YBand::Plane(y) => {
+                let yy = &y[..w];
+                for k in 0..pairs {
+                    let x = k * SAMPLE_STEP;
+                    let sat = mk[x] != 0;
+                    icp[k] = bc.index(yy[x], sat).min(zc);
+                    irp[k] = br.index(rr[x], sat).min(zr);
+                }
+                if odd {
+                    let sat = m[w] != 0;
+                    ic[pairs] = bc.index(y[w], sat).min(zc);
+                    ir[pairs] = br.index(r[w], sat).min(zr);
+                }
+            }
+            YBand::Lm { l, m: mm, weights } => {
+                let (ll, mmm) = (&l[..w], &mm[..w]);
+                for k in 0..pairs {
+                    let x = k * SAMPLE_STEP;
+                    // The same expression as a Y plane's (`Y = l L + m M`, no fused
+                    // multiply-add), so the same bits.
+                    let yv = weights.l * ll[x] + weights.m * mmm[x];
+                    let sat = mk[x] != 0;
+                    icp[k] = bc.index(yv, sat).min(zc);
+                    irp[k] = br.index(rr[x], sat).min(zr);
+                }
+                if odd {
+                    let sat = m[w] != 0;
+                    let yv = weights.l * l[w] + weights.m * mm[w];
+                    ic[pairs] = bc.index(yv, sat).min(zc);
+                    ir[pairs] = br.index(r[w], sat).min(zr);
+                }
+            }
         }
     }
 
@@ -472,13 +508,13 @@ fn indices(
             #[target_feature(enable = $feature)]
             #[allow(clippy::too_many_arguments)]
             unsafe fn $name(
-                y: &[f32],
+                y: YBand<'_>,
                 r: &[f32],
                 m: &[u8],
                 bc: Binner,
                 br: Binner,
-                ic: &mut [u32; RUN],
-                ir: &mut [u32; RUN],
+                ic: &mut [u32],
+                ir: &mut [u32],
             ) {
                 body(y, r, m, bc, br, ic, ir)
             }
@@ -622,7 +658,8 @@ mod tests {
 
     #[test]
     fn y_from_l_and_m_counts_what_a_y_plane_does() {
-        let (w, h) = (300usize, 37usize);
+        // An odd width: the last sample is a pixel without a pair.
+        let (w, h) = (301usize, 37usize);
         let (l, m, mask) = frame(w, h, 11);
         let (r, _, _) = frame(w, h, 12);
         let weights = PhotopicWeights::default();
@@ -634,20 +671,65 @@ mod tests {
         lmsr.planes[0] = l;
         lmsr.planes[1] = m;
         lmsr.planes[3] = r.clone();
-        for threads in [1usize, 2] {
+        for (isa, threads) in Isa::all_supported().flat_map(|i| [(i, 1usize), (i, 2)]) {
             let pool = rayon::ThreadPoolBuilder::new()
                 .num_threads(threads)
                 .build()
                 .unwrap();
             let (mut c, mut rd) = histograms();
             let (mut c2, mut rd2) = histograms();
-            let mut k = GoalCounter::new(w, h, threads, &c, &rd).unwrap();
+            let mut k = GoalCounter::new(w, h, threads, &c, &rd)
+                .unwrap()
+                .with_isa(isa)
+                .unwrap();
             pool.install(|| k.count(&y, &r, &mask, &mut c, &mut rd))
                 .unwrap();
             pool.install(|| k.count_lm(&lmsr, weights, &mask, &mut c2, &mut rd2))
                 .unwrap();
             same(&c, &c2);
             same(&rd, &rd2);
+        }
+    }
+
+    /// `Binner::index` on integer bit classes against its earlier f32-compare form: every
+    /// special value, every value next to a class boundary and random bit patterns (all
+    /// signs, NaN payloads, subnormals), both classes, with and without the mask.
+    #[test]
+    fn the_bit_classes_give_the_f32_compares_bins() {
+        let (c, r) = histograms();
+        let mut rng = Rng(21);
+        let edges = [
+            0u32,
+            1,
+            0x007f_ffff,
+            0x0080_0000,
+            0x0080_0001,
+            0x3f80_0000,
+            0x7f7f_ffff,
+            0x7f80_0000,
+            0x7f80_0001,
+            0x7fc0_0000,
+            0x7fff_ffff,
+            0x8000_0000,
+            0x8000_0001,
+            0xff80_0000,
+            0xffc0_0000,
+            0xffff_ffff,
+        ];
+        let values = edges
+            .into_iter()
+            .chain((0..2_000_000).map(|_| (rng.next() >> 32) as u32));
+        for bits in values {
+            let v = f32::from_bits(bits);
+            for b in [c.binner(), r.binner()] {
+                for sat in [false, true] {
+                    assert_eq!(
+                        b.index(v, sat),
+                        b.index_f32_selects(v, sat),
+                        "{bits:#010x} sat {sat}"
+                    );
+                }
+            }
         }
     }
 

@@ -24,15 +24,16 @@
 //! - otherwise it was black in every exposure: the value is 0 and no bit is set.
 //!
 //! Speed: every frame's `1 / (t * g)` and saturation bound is computed once per merge. The
-//! inner loop runs over a 256-pixel chunk of a row, all exposures of a pixel at once for
-//! windows of 1-4 (sums in registers), with no branches (selects only), so it auto-vectorises;
-//! the weights are integers in f32 (exact), so `den == 0` exactly marks "no usable sample". A
-//! LUT channel gathers `lin(z)` in a separate loop first. The rare flagged pixels get their
-//! bound in a scalar pass after a vector scan. The same source is compiled for the baseline
-//! target ([`Isa::Scalar`], the reference) and with SSE4.1 / AVX2 enabled, selected by the
-//! merger's [`Isa`]; without `mul_add` they give the same bits. Row bands run in parallel (see
-//! `bands`). [`HdrMerger::merge_lmsr`] fuses the merge with the RGBP -> LMSR matrix per chunk,
-//! so the RGBP radiance never goes to memory.
+//! inner loop runs over a chunk of a row (`CHUNK` pixels), all exposures of a pixel at once
+//! for windows of 1-4 (sums in registers), with no branches (selects only), so it
+//! auto-vectorises; the weights are integers in f32 (exact), so `den == 0` exactly marks "no
+//! usable sample". A LUT channel gathers `lin(z)` in a separate loop first. The rare flagged
+//! pixels get their bound in a scalar pass, and only chunks with a flag narrow the flags into
+//! the mask. The same source is compiled for the baseline target ([`Isa::Scalar`], the
+//! reference) and with SSE4.1 / AVX2 enabled, selected by the merger's [`Isa`]; without
+//! `mul_add` they give the same bits. Row bands run in parallel (see `bands`).
+//! [`HdrMerger::merge_lmsr`] fuses the merge with the RGBP -> LMSR matrix per chunk, so the
+//! RGBP radiance never goes to memory.
 
 use crate::cfa::Channel;
 use crate::color::{self, transform_rows, transform_rows_lmsr, Coeffs, ColorTransform};
@@ -43,10 +44,12 @@ use crate::radiance::bands;
 use crate::radiance::response::{hat_weight, Linearisation, Response};
 use crate::radiance::window::{ExposureWindow, MAX_EXPOSURES};
 
-/// Pixels per inner-loop chunk. Why 256: the merged channels and the gathered LUT values of a
-/// chunk (4 + 4 rows of 256 f32, 8 KB) stay in L1 next to the input rows, and fixed-size stack
-/// arrays need no heap scratch buffer.
-const CHUNK: usize = 256;
+/// Pixels per inner-loop chunk. Why 768: each chunk pays about 1000 instructions of slicing
+/// and dispatch for its 4 channels, which at 256 pixels had cost 4 instructions per pixel
+/// (docs/perf.md; 1320-pixel rows now take 2 chunks instead of 6), while the merged channels
+/// and flags of a chunk (24 KiB; 36 KiB with LUT channels' gathered values) stay in L1 (48
+/// KiB per core here) or at worst L2 next to the input rows.
+const CHUNK: usize = 768;
 
 /// The mask bit of channel `c` (R = 1, G = 2, B = 4, P = 8): set when no exposure measured that
 /// channel and at least one saturated it.
@@ -95,18 +98,23 @@ struct Inputs<'a> {
     frames: heapless::Vec<FrameIn<'a>, MAX_EXPOSURES>,
     lins: [ChannelLin<'a>; 4],
     max_dn: u16,
+    /// The least `te` of the window: every non-zero `den` is at least this (see
+    /// [`Kernel::finish`]).
+    te_min: f32,
     width: usize,
     coeffs: Option<Coeffs>,
 }
 
-/// The merge's chunk buffers: the merged channels, the saturation bits (in 32-bit lanes, as
-/// wide as the f32 compares that set them: u8 flags cost a pack per channel and vector;
-/// narrowed once per pixel) and a LUT channel's gathered values. 9 KiB: a band of the
-/// two-pass merge keeps one on its stack; the fused pass lends one per band
-/// ([`MergeScratch::boxed`]), so a row does not zero 9 KiB each time.
+/// The merge's chunk buffers: the merged channels, the saturation bits of each channel (in
+/// 32-bit lanes, as wide as the f32 compares that set them: u8 flags cost a pack per channel
+/// and vector; one array per channel, so each channel stores its bits without reading and
+/// nothing needs clearing; combined into the mask only in chunks that have one) and a LUT
+/// channel's gathered values. 36 KiB: a band of the two-pass merge keeps one on its stack;
+/// the fused pass lends one per band ([`MergeScratch::boxed`]), so a row does not zero 36 KiB
+/// each time.
 pub(crate) struct MergeScratch {
     merged: [[f32; CHUNK]; 4],
-    flags: [u32; CHUNK],
+    flags: [[u32; CHUNK]; 4],
     lins: [[f32; CHUNK]; 4],
 }
 
@@ -114,7 +122,7 @@ impl MergeScratch {
     fn zeroed() -> MergeScratch {
         MergeScratch {
             merged: [[0.0; CHUNK]; 4],
-            flags: [0; CHUNK],
+            flags: [[0; CHUNK]; 4],
             lins: [[0.0; CHUNK]; 4],
         }
     }
@@ -376,6 +384,7 @@ fn prepare<'a>(
         Linearisation::Lut(lut) => ChannelLin::Lut(&lut[..=response.max_dn as usize]),
     });
     let mut frames = heapless::Vec::new();
+    let mut te_min = f32::INFINITY;
     for (planes, meta) in window.iter() {
         // The window validated every frame on push; this keeps the merge honest on its own.
         meta.validate()?;
@@ -393,12 +402,14 @@ fn prepare<'a>(
         let sat = Channel::ALL.map(|c| response.lin(c, response.max_dn) * inv);
         // Cannot fail: a window holds at most MAX_EXPOSURES frames.
         let te = (meta.exposure_s * meta.analogue_gain) as f32;
+        te_min = te_min.min(te);
         let _ = frames.push(FrameIn { planes, te, sat });
     }
     Ok(Inputs {
         frames,
         lins,
         max_dn: response.max_dn,
+        te_min,
         width: window.width(),
         coeffs,
     })
@@ -473,10 +484,9 @@ fn run_job(job: &mut Job<'_>, inp: &Inputs<'_>, scratch: &mut MergeScratch) {
         let mut x0 = 0;
         while x0 < w {
             let len = CHUNK.min(w - x0);
-            let flags = &mut flags[..len];
-            flags.fill(0);
-            for (c, m) in merged.iter_mut().enumerate() {
-                merge_channel(c, inp, y, x0, &mut m[..len], flags, lins);
+            let mut any = false;
+            for (c, (m, f)) in merged.iter_mut().zip(flags.iter_mut()).enumerate() {
+                any |= merge_channel(c, inp, y, x0, &mut m[..len], &mut f[..len], lins);
             }
             let o = r * w + x0;
             let [m0, m1, m2, m3] = &*merged;
@@ -491,20 +501,30 @@ fn run_job(job: &mut Job<'_>, inp: &Inputs<'_>, scratch: &mut MergeScratch) {
                     }
                 }
             }
-            let mut saturated = 0usize;
-            for (m, &f) in job.mask[o..o + len].iter_mut().zip(flags.iter()) {
-                // At most 15 (four bits): the truncating cast is exact.
-                *m = f as u8;
-                saturated += usize::from(f != 0);
+            let mask = &mut job.mask[o..o + len];
+            if !any {
+                // No flag in the chunk (the common case): the narrowing and the count below
+                // had cost 2.4 instructions per pixel.
+                mask.fill(0);
+            } else {
+                let mut saturated = 0usize;
+                let [f0, f1, f2, f3] = &*flags;
+                for (i, m) in mask.iter_mut().enumerate() {
+                    let f = f0[i] | f1[i] | f2[i] | f3[i];
+                    // At most 15 (four bits): the truncating cast is exact.
+                    *m = f as u8;
+                    saturated += usize::from(f != 0);
+                }
+                job.saturated += saturated;
             }
-            job.saturated += saturated;
             x0 += len;
         }
     }
 }
 
-/// Merges channel `c` of pixels `x0 .. x0 + out.len()` of row `y` into `out`, setting the
-/// channel's bit in `flags` where no exposure measured it but one saturated it.
+/// Merges channel `c` of pixels `x0 .. x0 + out.len()` of row `y` into `out` and writes
+/// `flags`: the channel's bit where no exposure measured it but one saturated it, else 0;
+/// returns whether it set any.
 #[inline(always)]
 fn merge_channel(
     c: usize,
@@ -514,10 +534,11 @@ fn merge_channel(
     out: &mut [f32],
     flags: &mut [u32],
     lins: &mut [[f32; CHUNK]; 4],
-) {
+) -> bool {
     let k = Kernel {
         max_dn: inp.max_dn,
         bit: 1u32 << c,
+        te_min: inp.te_min,
     };
     match inp.lins[c] {
         ChannelLin::Linear => k.channel::<false>(&[], c, inp, y, x0, out, flags, lins),
@@ -530,6 +551,7 @@ fn merge_channel(
 struct Kernel {
     max_dn: u16,
     bit: u32,
+    te_min: f32,
 }
 
 impl Kernel {
@@ -549,7 +571,7 @@ impl Kernel {
         out: &mut [f32],
         flags: &mut [u32],
         lins: &mut [[f32; CHUNK]; 4],
-    ) {
+    ) -> bool {
         let fr = &inp.frames[..];
         let n = out.len();
         let row = |k: usize| &fr[k].planes.planes[c].row(y)[x0..x0 + n];
@@ -643,8 +665,15 @@ impl Kernel {
     /// which must then have been saturated.
     #[inline(always)]
     fn finish(self, acc: Acc) -> (f32, u32) {
-        // `den` is 0 exactly when every weight was 0, and then `num` is 0 too.
-        let den = if acc.den > 0.0 { acc.den } else { 1.0 };
+        // `den` is 0 exactly when every weight was 0, and then `num` is 0 too (0 / te_min).
+        // Else it is at least `te_min` (a weight is an integer >= 1, `1 * te` is exact and the
+        // terms are >= 0), so the max leaves it unchanged: one `maxps` where a compare and a
+        // blend against 1.0 gave the same bits.
+        let den = if acc.den > self.te_min {
+            acc.den
+        } else {
+            self.te_min
+        };
         let flagged = (acc.den == 0.0) & (acc.zsum > 0.0);
         (acc.num / den, if flagged { self.bit } else { 0 })
     }
@@ -675,7 +704,7 @@ impl Kernel {
         sat: [f32; N],
         out: &mut [f32],
         flags: &mut [u32],
-    ) {
+    ) -> bool {
         let n = out.len();
         let rows = rows.map(|r| &r[..n]);
         let lins = lins.map(|l| &l[..n]);
@@ -697,12 +726,13 @@ impl Kernel {
         for i in 0..n {
             let (v, fl) = pixel(i);
             out[i] = v;
-            flags[i] |= fl;
+            flags[i] = fl;
             any |= fl;
         }
         if any != 0 {
             self.fix_saturated(&rows, &sat, out, flags);
         }
+        any != 0
     }
 
     /// Any number of exposures: frame by frame into stack accumulators, the same operations
@@ -718,7 +748,7 @@ impl Kernel {
         x0: usize,
         out: &mut [f32],
         flags: &mut [u32],
-    ) {
+    ) -> bool {
         let n = out.len();
         let mut acc = [Acc::default(); CHUNK];
         let mut lin = [0.0f32; CHUNK];
@@ -736,10 +766,11 @@ impl Kernel {
         for i in 0..n {
             let (v, f) = self.finish(acc[i]);
             out[i] = v;
-            flags[i] |= f;
+            flags[i] = f;
         }
         // Flagged pixels: the bound, frame by frame as in `fix_saturated`.
-        if flags.iter().any(|&f| f & self.bit != 0) {
+        let any = flags.iter().any(|&f| f & self.bit != 0);
+        if any {
             for (i, o) in out.iter_mut().enumerate() {
                 if flags[i] & self.bit != 0 {
                     *o = frames
@@ -749,6 +780,7 @@ impl Kernel {
                 }
             }
         }
+        any
     }
 }
 
