@@ -238,6 +238,10 @@ fn run_writes_n_png_frames_of_the_source_size() {
         "64x48",
         "--frames",
         "5",
+        // Nothing dropped however slowly the machine renders (realtime pacing drops a frame
+        // when the pipeline falls behind the virtual camera, as it can under qemu-user).
+        "--pace",
+        "fast",
         "--display",
         &format!("png:{}", s(&out)),
     ]);

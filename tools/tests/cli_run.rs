@@ -144,8 +144,17 @@ fn a_slow_sink_drops_frames_and_keeps_latency_bounded() {
     // Queue of 1: a frame waits at most for the one being shown, plus its own turn, plus a
     // capture interval; 3 frame times of the sink is generous, and far below the 2 s that an
     // unbounded queue would reach by the end.
+    // Under an emulator (CI's aarch64 run under qemu-user) a frame of the pipeline takes tens
+    // of milliseconds and the machine is shared, so the bound there is 1 s: still well below
+    // the 3 s that 60 dropped frames of 50 ms would have queued without the bound.
+    let emulated = std::env::var("MESOPIC_TEST_RUNNER").is_ok_and(|r| !r.trim().is_empty());
+    let bound = if emulated {
+        1000.0
+    } else {
+        3.0 * delay_ms + 60.0
+    };
     let max = slow["latency"]["max_ms"].as_f64().unwrap();
-    assert!(max < 3.0 * delay_ms + 60.0, "latency grew: {slow}");
+    assert!(max < bound, "latency grew: {slow}");
     assert!(
         slow["latency"]["median_ms"].as_f64().unwrap() >= delay_ms,
         "the latency includes the display time: {slow}"
