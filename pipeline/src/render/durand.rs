@@ -567,7 +567,6 @@ unsafe fn slice_gains_avx2(
     log: &[f32],
     out: &mut [f32],
 ) {
-    use super::simd::Avx2;
     use std::arch::x86_64::*;
     let w = log.len().min(out.len()).min(col_lo.len()).min(col_w.len());
     let w = w.min(col_off.len());
@@ -584,6 +583,24 @@ unsafe fn slice_gains_avx2(
         let zero = _mm256_setzero_ps();
         let zmax = _mm256_set1_ps(k.zmax);
         let minw = _mm256_set1_ps(MIN_WEIGHT);
+        // exp2's constants, hidden from constant folding: held in registers or read as
+        // memory operands instead of re-broadcast at every use (11 instructions per 8 pixels).
+        let c = fastmath::EXP2_C;
+        let kc: [__m256; 9] = std::hint::black_box(
+            [
+                -126.0,
+                127.0,
+                fastmath::ROUND_MAGIC,
+                c[0],
+                c[1],
+                c[2],
+                c[3],
+                c[4],
+                c[5],
+            ]
+            .map(|v| _mm256_set1_ps(v)),
+        );
+        let minw = std::hint::black_box(minw);
         let scale_v = _mm256_set1_ps(scale);
         let offset_v = _mm256_set1_ps(offset);
         let p = slice.as_ptr();
@@ -601,16 +618,28 @@ unsafe fn slice_gains_avx2(
             let (num, den) = slice_lerp8(p, &ii, k.gz2, wx, wz);
             let ok = _mm256_cmp_ps::<_CMP_GT_OQ>(den, minw);
             let base = _mm256_blendv_ps(v, _mm256_div_ps(num, den), ok);
-            // The gain's exponent (base 2), then fastmath's exp2 on the eight lanes (a fixed
-            // eight-lane loop: one vector of each operation).
-            let mut e = [0.0f32; 8];
-            _mm256_storeu_ps(e.as_mut_ptr(), _mm256_fmadd_ps(base, scale_v, offset_v));
-            for l in e.iter_mut() {
-                *l = fastmath::exp2_with::<Avx2>(*l);
+            // The gain's exponent (base 2), then `fastmath::exp2_with::<Avx2>`'s operations
+            // on the eight lanes (max/min return their second operand on NaN: -126, as its
+            // selects).
+            let x2 = _mm256_fmadd_ps(base, scale_v, offset_v);
+            let x2 = _mm256_min_ps(_mm256_max_ps(x2, kc[0]), kc[1]);
+            let big = _mm256_add_ps(x2, kc[2]);
+            let f = _mm256_sub_ps(x2, _mm256_sub_ps(big, kc[2]));
+            let mut pe = kc[3 + 5];
+            for j in (0..5).rev() {
+                pe = _mm256_fmadd_ps(pe, f, kc[3 + j]);
             }
+            let ex = _mm256_add_epi32(
+                _mm256_sub_epi32(
+                    _mm256_castps_si256(big),
+                    _mm256_set1_epi32(fastmath::ROUND_MAGIC_BITS),
+                ),
+                _mm256_set1_epi32(127),
+            );
+            let e = _mm256_mul_ps(pe, _mm256_castsi256_ps(_mm256_slli_epi32::<23>(ex)));
             // v - v is 0 for finite v, NaN for +-inf and NaN (no constants held for the test).
             let finite = _mm256_cmp_ps::<_CMP_EQ_OQ>(_mm256_sub_ps(v, v), zero);
-            let g = _mm256_and_ps(_mm256_loadu_ps(e.as_ptr()), finite);
+            let g = _mm256_and_ps(e, finite);
             _mm256_storeu_ps(out.as_mut_ptr().add(x), g);
             x += 8;
         }

@@ -19,7 +19,9 @@
 //!   Purkinje gain control's `1 / sqrt` by the hardware estimates and a Newton step
 //!   (`simd::Ops`) instead of the divider;
 //! - the final step maps a row into planar linear rows, then encodes them with one table
-//!   gather per 8 values ([`super::encode`], AVX2) and a byte shuffle into interleaved RGB;
+//!   gather per 8 values ([`super::encode`]) and a byte shuffle into interleaved RGB; with
+//!   AVX2 both in one loop (`finish_rgb8_avx2`: the codes go from registers to the bytes, the
+//!   in-cube test on the channels' bits as unsigned integers);
 //! - per block of 16 pixels, one test skips work no lane needs: `s-` when every lane is above
 //!   `t1` (1) or at/below `t0` (0), `s+` when no lane reaches `t2`, the Purkinje gain control
 //!   and the rod term when no lane's rods are above `t0`. The skipped lanes get exactly the
@@ -30,7 +32,16 @@
 //!   registers and LLVM's SLP vectoriser split many lane loops into odd-width pieces (78 ->
 //!   58 instructions per pixel in `mesopic bench`). Its dot products and `s-`-weighted sums
 //!   are fused multiply-adds, and a weight that the block's side makes exactly 1 is not
-//!   multiplied.
+//!   multiplied;
+//! - pass 2's AVX2 row (`avx2::row`) goes further: each block's sides are decided first,
+//!   then a body compiled for those sides runs (const generics: goal cones above / taper,
+//!   rods below / above / taper, the same for the current rendering, or none: 42 bodies), so
+//!   no decision is left inside the lane code; the outputs go straight to the row buffers,
+//!   the counters stay in registers over the row, the helpers' constants are held as
+//!   loop-invariant vectors (not re-broadcast at each use), and a row's last partial block
+//!   is a whole block moved back to end at the row's end. Blocks where some `s+` fires run
+//!   `avx2::block`. The same bits as `avx2::block` (`render/tests.rs` checks it): 57.5 -> 41
+//!   instructions per pixel.
 
 // Lane loops index several fixed-size arrays by the lane (reads clearer than zips of five
 // iterators, and vectorises the same); comparisons are written negated on purpose where NaN
@@ -627,48 +638,112 @@ mod avx2 {
         unsafe { _mm256_set1_ps(v) }
     }
 
+    /// The fixed constants of the helpers below as vectors. Built once per row with
+    /// [`K::opaque`] in [`row`], they are loop-invariant values that LLVM keeps in registers
+    /// or reads as memory operands; as plain constants it re-broadcast every one of them at
+    /// each use (about 38 broadcasts per 8 pixels).
+    #[derive(Clone, Copy)]
+    pub(super) struct K {
+        one: F,
+        max: F,
+        half: F,
+        three_half: F,
+        exp_lo: F,
+        exp_hi: F,
+        magic: F,
+        exp_c: [F; 6],
+        magic_bits: __m256i,
+        bias: __m256i,
+        exp_mask: __m256i,
+        mant_mask: __m256i,
+        one_bits: __m256i,
+        sqrt2: F,
+        log_p: [F; 8],
+        neg_min_pos: F,
+        forty: F,
+        log2e: F,
+        min_pos: F,
+        inf: F,
+        neg_inf: F,
+        log10_2: F,
+    }
+
+    impl K {
+        #[inline(always)]
+        pub(super) unsafe fn new() -> K {
+            unsafe {
+                K {
+                    one: sp(1.0),
+                    max: sp(f32::MAX),
+                    half: sp(0.5),
+                    three_half: sp(1.5),
+                    exp_lo: sp(-126.0),
+                    exp_hi: sp(127.0),
+                    magic: sp(fastmath::ROUND_MAGIC),
+                    exp_c: fastmath::EXP2_C.map(|c| sp(c)),
+                    magic_bits: _mm256_set1_epi32(fastmath::ROUND_MAGIC_BITS),
+                    bias: _mm256_set1_epi32(127),
+                    exp_mask: _mm256_set1_epi32(0xff),
+                    mant_mask: _mm256_set1_epi32(0x007f_ffff),
+                    one_bits: _mm256_set1_epi32(0x3f80_0000),
+                    sqrt2: sp(std::f32::consts::SQRT_2),
+                    log_p: fastmath::LOG2_P.map(|c| sp(c)),
+                    neg_min_pos: sp(-f32::MIN_POSITIVE),
+                    forty: sp(40.0),
+                    log2e: sp(std::f32::consts::LOG2_E),
+                    min_pos: sp(f32::MIN_POSITIVE),
+                    inf: sp(f32::INFINITY),
+                    neg_inf: sp(f32::NEG_INFINITY),
+                    log10_2: sp(std::f32::consts::LOG10_2),
+                }
+            }
+        }
+
+        /// [`K::new`] hidden from constant folding (see the type's docs).
+        #[inline(always)]
+        unsafe fn opaque() -> K {
+            std::hint::black_box(unsafe { K::new() })
+        }
+    }
+
     /// `1 / x`: the estimate and one Newton step (as `simd::Avx2::rcp`).
     #[inline(always)]
-    unsafe fn rcp(v: F) -> F {
+    unsafe fn rcp(k: &K, v: F) -> F {
         unsafe {
             let r = _mm256_rcp_ps(v);
-            let e = _mm256_fnmadd_ps(v, r, sp(1.0));
+            let e = _mm256_fnmadd_ps(v, r, k.one);
             _mm256_fmadd_ps(r, e, r)
         }
     }
 
     /// `1 / sqrt(x)` (as `simd::Avx2::rsqrt`).
     #[inline(always)]
-    unsafe fn rsqrt(x: F) -> F {
+    unsafe fn rsqrt(k: &K, x: F) -> F {
         unsafe {
-            let v = _mm256_min_ps(x, sp(f32::MAX));
+            let v = _mm256_min_ps(x, k.max);
             let y = _mm256_rsqrt_ps(v);
-            let h = _mm256_mul_ps(sp(0.5), v);
-            let t = _mm256_fnmadd_ps(_mm256_mul_ps(h, y), y, sp(1.5));
+            let h = _mm256_mul_ps(k.half, v);
+            let t = _mm256_fnmadd_ps(_mm256_mul_ps(h, y), y, k.three_half);
             _mm256_mul_ps(y, t)
         }
     }
 
     /// `fastmath::exp2_with` on 8 lanes.
     #[inline(always)]
-    unsafe fn exp2(x: F) -> F {
+    unsafe fn exp2(k: &K, x: F) -> F {
         unsafe {
             // max/min return their second operand on NaN: NaN counts as -126.
-            let x = _mm256_min_ps(_mm256_max_ps(x, sp(-126.0)), sp(127.0));
-            let big = _mm256_add_ps(x, sp(fastmath::ROUND_MAGIC));
-            let n = _mm256_sub_ps(big, sp(fastmath::ROUND_MAGIC));
+            let x = _mm256_min_ps(_mm256_max_ps(x, k.exp_lo), k.exp_hi);
+            let big = _mm256_add_ps(x, k.magic);
+            let n = _mm256_sub_ps(big, k.magic);
             let f = _mm256_sub_ps(x, n);
-            let c = fastmath::EXP2_C;
-            let mut p = sp(c[5]);
-            for k in (0..5).rev() {
-                p = _mm256_fmadd_ps(p, f, sp(c[k]));
+            let mut p = k.exp_c[5];
+            for j in (0..5).rev() {
+                p = _mm256_fmadd_ps(p, f, k.exp_c[j]);
             }
             let e = _mm256_add_epi32(
-                _mm256_sub_epi32(
-                    _mm256_castps_si256(big),
-                    _mm256_set1_epi32(fastmath::ROUND_MAGIC_BITS),
-                ),
-                _mm256_set1_epi32(127),
+                _mm256_sub_epi32(_mm256_castps_si256(big), k.magic_bits),
+                k.bias,
             );
             _mm256_mul_ps(p, _mm256_castsi256_ps(_mm256_slli_epi32::<23>(e)))
         }
@@ -676,26 +751,25 @@ mod avx2 {
 
     /// `fastmath::log2_with` on 8 lanes (positive normal inputs).
     #[inline(always)]
-    unsafe fn log2(x: F) -> F {
+    unsafe fn log2(k: &K, x: F) -> F {
         unsafe {
             let bits = _mm256_castps_si256(x);
             let e = _mm256_sub_epi32(
-                _mm256_and_si256(_mm256_srli_epi32::<23>(bits), _mm256_set1_epi32(0xff)),
-                _mm256_set1_epi32(127),
+                _mm256_and_si256(_mm256_srli_epi32::<23>(bits), k.exp_mask),
+                k.bias,
             );
             let m = _mm256_castsi256_ps(_mm256_or_si256(
-                _mm256_and_si256(bits, _mm256_set1_epi32(0x007f_ffff)),
-                _mm256_set1_epi32(0x3f80_0000),
+                _mm256_and_si256(bits, k.mant_mask),
+                k.one_bits,
             ));
-            let big = _mm256_cmp_ps::<_CMP_GT_OQ>(m, sp(std::f32::consts::SQRT_2));
-            let m = _mm256_blendv_ps(m, _mm256_mul_ps(sp(0.5), m), big);
+            let big = _mm256_cmp_ps::<_CMP_GT_OQ>(m, k.sqrt2);
+            let m = _mm256_blendv_ps(m, _mm256_mul_ps(k.half, m), big);
             // big is all ones (-1) where the exponent grows by one.
             let e = _mm256_sub_epi32(e, _mm256_castps_si256(big));
-            let t = _mm256_sub_ps(m, sp(1.0));
-            let c = fastmath::LOG2_P;
-            let mut p = sp(c[7]);
-            for k in (0..7).rev() {
-                p = _mm256_fmadd_ps(p, t, sp(c[k]));
+            let t = _mm256_sub_ps(m, k.one);
+            let mut p = k.log_p[7];
+            for j in (0..7).rev() {
+                p = _mm256_fmadd_ps(p, t, k.log_p[j]);
             }
             _mm256_fmadd_ps(t, p, _mm256_cvtepi32_ps(e))
         }
@@ -703,42 +777,39 @@ mod avx2 {
 
     /// `s-` of one vector of a block on `side` (the generic `minus_block`'s arithmetic).
     #[inline(always)]
-    unsafe fn minus(s: &ScaleF32, side: Side, x: F) -> F {
+    unsafe fn minus(k: &K, s: &ScaleF32, side: Side, x: F) -> F {
         unsafe {
             match side {
                 Side::Below => return _mm256_setzero_ps(),
-                Side::Above => return sp(1.0),
+                Side::Above => return k.one,
                 Side::Taper => {}
             }
             let a = _mm256_sub_ps(x, sp(s.t0));
             let b = _mm256_sub_ps(x, sp(s.t1));
             let q = _mm256_mul_ps(sp(s.w), _mm256_add_ps(a, b));
             // min returns its second operand on NaN: -MIN_POSITIVE, as the select.
-            let d = rcp(_mm256_min_ps(_mm256_mul_ps(a, b), sp(-f32::MIN_POSITIVE)));
+            let d = rcp(k, _mm256_min_ps(_mm256_mul_ps(a, b), k.neg_min_pos));
             let z = _mm256_mul_ps(q, d);
-            let zc = _mm256_min_ps(z, sp(40.0));
-            let e = rcp(_mm256_add_ps(
-                exp2(_mm256_mul_ps(zc, sp(std::f32::consts::LOG2_E))),
-                sp(1.0),
-            ));
-            let v = _mm256_and_ps(_mm256_cmp_ps::<_CMP_LT_OQ>(z, sp(40.0)), e);
+            let zc = _mm256_min_ps(z, k.forty);
+            let e = rcp(k, _mm256_add_ps(exp2(k, _mm256_mul_ps(zc, k.log2e)), k.one));
+            let v = _mm256_and_ps(_mm256_cmp_ps::<_CMP_LT_OQ>(z, k.forty), e);
             let v = _mm256_and_ps(_mm256_cmp_ps::<_CMP_GT_OQ>(x, sp(s.t0)), v);
-            _mm256_blendv_ps(v, sp(1.0), _mm256_cmp_ps::<_CMP_GE_OQ>(x, sp(s.t1)))
+            _mm256_blendv_ps(v, k.one, _mm256_cmp_ps::<_CMP_GE_OQ>(x, sp(s.t1)))
         }
     }
 
     /// `s+` of one vector (1 when the block has no lane at or above `t2`).
     #[inline(always)]
-    unsafe fn plus(s: &ScaleF32, active: bool, x: F) -> F {
+    unsafe fn plus(k: &K, s: &ScaleF32, active: bool, x: F) -> F {
         unsafe {
             if !active {
-                return sp(1.0);
+                return k.one;
             }
             let u = _mm256_mul_ps(_mm256_max_ps(x, sp(s.t2)), sp(s.inv_t2));
-            let base = _mm256_add_ps(_mm256_sub_ps(u, sp(1.0)), sp(s.c));
-            let pw = exp2(_mm256_mul_ps(sp(s.alpha1), log2(base)));
-            let v = _mm256_div_ps(_mm256_sub_ps(_mm256_add_ps(sp(1.0), pw), sp(s.c_pow)), u);
-            _mm256_blendv_ps(sp(1.0), v, _mm256_cmp_ps::<_CMP_GE_OQ>(x, sp(s.t2)))
+            let base = _mm256_add_ps(_mm256_sub_ps(u, k.one), sp(s.c));
+            let pw = exp2(k, _mm256_mul_ps(sp(s.alpha1), log2(k, base)));
+            let v = _mm256_div_ps(_mm256_sub_ps(_mm256_add_ps(k.one, pw), sp(s.c_pow)), u);
+            _mm256_blendv_ps(k.one, v, _mm256_cmp_ps::<_CMP_GE_OQ>(x, sp(s.t2)))
         }
     }
 
@@ -769,12 +840,12 @@ mod avx2 {
 
     /// Eq. 27's `p_c` (exponent -0.5).
     #[inline(always)]
-    unsafe fn gain(rd: &Rend, c: &[F; 3], reff: F) -> [F; 3] {
+    unsafe fn gain(k: &K, rd: &Rend, c: &[F; 3], reff: F) -> [F; 3] {
         unsafe {
             let mut p = [_mm256_setzero_ps(); 3];
             for ch in 0..3 {
-                let b = _mm256_fmadd_ps(sp(rd.ga), c[ch], sp(1.0));
-                p[ch] = rsqrt(_mm256_fmadd_ps(sp(rd.gk[ch]), reff, b));
+                let b = _mm256_fmadd_ps(sp(rd.ga), c[ch], k.one);
+                p[ch] = rsqrt(k, _mm256_fmadd_ps(sp(rd.gk[ch]), reff, b));
             }
             p
         }
@@ -821,6 +892,7 @@ mod avx2 {
         // SAFETY (whole block): loads and stores at h * 8 .. h * 8 + 8 <= N of N-lane arrays;
         // the intrinsics need AVX2 and FMA (the caller's contract).
         unsafe {
+            let k = &K::new();
             let zero = _mm256_setzero_ps();
             for h in 0..N / 8 {
                 let off = h * 8;
@@ -839,18 +911,18 @@ mod avx2 {
                     _mm256_max_ps(s, zero),
                 ];
                 let rr = _mm256_max_ps(r, zero);
-                let den = _mm256_min_ps(_mm256_fmadd_ps(rr, sp(f.inv_h), sp(1.0)), sp(f32::MAX));
-                let reff = _mm256_mul_ps(rr, rcp(den));
+                let den = _mm256_min_ps(_mm256_fmadd_ps(rr, sp(f.inv_h), k.one), k.max);
+                let reff = _mm256_mul_ps(rr, rcp(k, den));
                 let ycc = if cones {
                     dot3(&f.cones.y, l, m, s)
                 } else {
                     zero
                 };
-                let smc = minus(&f.goal.cones, goal.cones, y);
-                let smr = minus(&f.goal.rods, goal.rods, r);
-                let spl = plus(&f.goal.cones, goal.plus, y);
+                let smc = minus(k, &f.goal.cones, goal.cones, y);
+                let smr = minus(k, &f.goal.rods, goal.rods, r);
+                let spl = plus(k, &f.goal.cones, goal.plus, y);
                 let (p, rl) = if goal.rods_seen() {
-                    let p = gain(&f.goal, &c, reff);
+                    let p = gain(k, &f.goal, &c, reff);
                     let rl = dot_r(&f.goal.kl, &p, reff);
                     (p, rl)
                 } else {
@@ -869,20 +941,17 @@ mod avx2 {
                 );
                 _mm256_storeu_ps(o.lum.as_mut_ptr().add(off), lum);
                 let valid = _mm256_and_ps(
-                    _mm256_cmp_ps::<_CMP_GE_OQ>(lum, sp(f32::MIN_POSITIVE)),
-                    _mm256_cmp_ps::<_CMP_LT_OQ>(lum, sp(f32::INFINITY)),
+                    _mm256_cmp_ps::<_CMP_GE_OQ>(lum, k.min_pos),
+                    _mm256_cmp_ps::<_CMP_LT_OQ>(lum, k.inf),
                 );
-                let lg = _mm256_mul_ps(
-                    log2(_mm256_max_ps(lum, sp(f32::MIN_POSITIVE))),
-                    sp(std::f32::consts::LOG10_2),
-                );
-                let log = _mm256_blendv_ps(sp(f32::NEG_INFINITY), lg, valid);
+                let lg = _mm256_mul_ps(log2(k, _mm256_max_ps(lum, k.min_pos)), k.log10_2);
+                let log = _mm256_blendv_ps(k.neg_inf, lg, valid);
                 _mm256_storeu_ps(o.log.as_mut_ptr().add(off), log);
                 if !FULL {
                     continue;
                 }
                 let cm = f.cones.m;
-                let k = f.goal.k;
+                let km = f.goal.k;
                 for ch in 0..3 {
                     let mut out = if cones {
                         times(dot3(&cm[ch], l, m, s), smc, goal.cones)
@@ -890,24 +959,24 @@ mod avx2 {
                         zero
                     };
                     if goal.rods_seen() {
-                        out = times_add(dot_r(&k[ch], &p, reff), smr, goal.rods, out);
+                        out = times_add(dot_r(&km[ch], &p, reff), smr, goal.rods, out);
                     }
                     _mm256_storeu_ps(o.rgb[ch].as_mut_ptr().add(off), _mm256_and_ps(keep, out));
                 }
                 let visible = _mm256_cmp_ps::<_CMP_GT_OQ>(lum, zero);
-                let counted = _mm256_cmp_ps::<_CMP_GT_OQ>(log, sp(f32::NEG_INFINITY));
+                let counted = _mm256_cmp_ps::<_CMP_GT_OQ>(log, k.neg_inf);
                 let (post, kappa) = match now {
                     Some((rd, sn)) => {
-                        let smc_t = minus(&rd.cones, sn.cones, y);
-                        let smr_t = minus(&rd.rods, sn.rods, r);
-                        let sp_t = plus(&rd.cones, sn.plus, y);
+                        let smc_t = minus(k, &rd.cones, sn.cones, y);
+                        let smr_t = minus(k, &rd.rods, sn.rods, r);
+                        let sp_t = plus(k, &rd.cones, sn.plus, y);
                         let rl_t = if !sn.rods_seen() {
                             zero
                         } else if f.share_gain && goal.rods_seen() {
                             // Equal pupils: the same gain control and luminance row.
                             rl
                         } else {
-                            dot_r(&rd.kl, &gain(rd, &c, reff), reff)
+                            dot_r(&rd.kl, &gain(k, rd, &c, reff), reff)
                         };
                         let lum_t = times_add(rl_t, smr_t, sn.rods, times(ycc, smc_t, sn.cones));
                         let num = _mm256_max_ps(lum_t, zero);
@@ -917,7 +986,7 @@ mod avx2 {
                         } else {
                             num
                         };
-                        let inv = rcp(_mm256_max_ps(lum, sp(f32::MIN_POSITIVE)));
+                        let inv = rcp(k, _mm256_max_ps(lum, k.min_pos));
                         let post = _mm256_and_ps(visible, _mm256_mul_ps(num, inv));
                         let kappa = if goal.plus {
                             _mm256_div_ps(post, spl)
@@ -926,12 +995,442 @@ mod avx2 {
                         };
                         (post, _mm256_and_ps(counted, kappa))
                     }
-                    None => (_mm256_and_ps(visible, spl), _mm256_and_ps(counted, sp(1.0))),
+                    None => (_mm256_and_ps(visible, spl), _mm256_and_ps(counted, k.one)),
                 };
                 _mm256_storeu_ps(o.post.as_mut_ptr().add(off), post);
                 _mm256_storeu_ps(o.kappa.as_mut_ptr().add(off), kappa);
             }
         }
+    }
+    /// Side codes of the specialised bodies ([`row`]): every lane at or below `t0` (rods
+    /// only: the rod term and its gain control skipped), every lane at or above `t1` (the
+    /// taper skipped as exactly 1), or the taper computed.
+    const B: u8 = 0;
+    const A: u8 = 1;
+    const T: u8 = 2;
+
+    /// The [`Side`] of a const side code.
+    #[inline(always)]
+    const fn side_of(code: u8) -> Side {
+        match code {
+            B => Side::Below,
+            A => Side::Above,
+            _ => Side::Taper,
+        }
+    }
+
+    /// [`side`] of two vectors.
+    #[inline(always)]
+    unsafe fn side_v(s: &ScaleF32, x0: F, x1: F) -> Side {
+        unsafe {
+            let (t0, t1) = (sp(s.t0), sp(s.t1));
+            let hi = _mm256_and_ps(
+                _mm256_cmp_ps::<_CMP_GE_OQ>(x0, t1),
+                _mm256_cmp_ps::<_CMP_GE_OQ>(x1, t1),
+            );
+            if _mm256_movemask_ps(hi) == 0xff {
+                return Side::Above;
+            }
+            let above = _mm256_or_ps(
+                _mm256_cmp_ps::<_CMP_GT_OQ>(x0, t0),
+                _mm256_cmp_ps::<_CMP_GT_OQ>(x1, t0),
+            );
+            if _mm256_movemask_ps(above) == 0 {
+                Side::Below
+            } else {
+                Side::Taper
+            }
+        }
+    }
+
+    /// Whether some lane of two vectors is at or above `t2`.
+    #[inline(always)]
+    unsafe fn any_plus_v(s: &ScaleF32, x0: F, x1: F) -> bool {
+        unsafe {
+            let t2 = sp(s.t2);
+            let ge = _mm256_or_ps(
+                _mm256_cmp_ps::<_CMP_GE_OQ>(x0, t2),
+                _mm256_cmp_ps::<_CMP_GE_OQ>(x1, t2),
+            );
+            _mm256_movemask_ps(ge) != 0
+        }
+    }
+
+    /// The side code of a cone taper: a block below `t0` computes the taper, which gives
+    /// exactly the 0 that the skip would (every lane at or below `t0` and below `t1`).
+    #[inline(always)]
+    fn cone_code(s: &ScaleF32, side: Side) -> u8 {
+        match side {
+            Side::Above => A,
+            Side::Below if s.t0 < s.t1 => T,
+            Side::Below => B,
+            Side::Taper => T,
+        }
+    }
+
+    /// The side code of a rod taper.
+    #[inline(always)]
+    fn rod_code(side: Side) -> u8 {
+        match side {
+            Side::Below => B,
+            Side::Above => A,
+            Side::Taper => T,
+        }
+    }
+
+    /// One row's pointers for [`row`] (all checked at least `w` long).
+    struct RowPtr {
+        l: *const f32,
+        m: *const f32,
+        s: *const f32,
+        r: *const f32,
+        /// The Y row, or null with `yw` (Y from L and M).
+        y: *const f32,
+        yw: [f32; 2],
+        mask: *const u8,
+        rgb: [*mut f32; 3],
+        lum: *mut f32,
+        log: *mut f32,
+        post: *mut f32,
+    }
+
+    /// What a block adds to the row's per-lane counters: kappa, and -1 per counted lane.
+    type Acc = ([F; 2], [__m256i; 2]);
+
+    /// Pass 2's full blocks of one row, each by a body compiled for its block's sides (so
+    /// that no decision is left inside the lane code and the intermediates stay in
+    /// registers); blocks whose `s+` fires take [`block`]. The same numbers as [`block`] bit
+    /// for bit (the same operations: a cone block below `t0` computes the taper, which is
+    /// exactly the skip's 0). Adds to the per-lane counters `visible` and `kappa` as
+    /// `FullStore` does; returns the first pixel not done: `w`, or 0 for rows shorter than a
+    /// block and modes other than `Mode::Full` (nothing done).
+    ///
+    /// # Safety
+    /// The CPU must have AVX2 and FMA.
+    #[inline(always)]
+    pub(super) unsafe fn row(
+        f: &Frame,
+        inp: &super::RowIn<'_>,
+        out: &mut super::RowOut<'_>,
+        visible: &mut [u32; N],
+        kappa: &mut [f32; N],
+    ) -> usize {
+        let w = inp.mask.len();
+        let [l, m, s, r, y] = inp.lmsry;
+        let fits = [l, m, s, r].iter().all(|p| p.len() >= w)
+            && (inp.yw.is_some() || y.len() >= w)
+            && out.rgb.iter().all(|p| p.len() >= w)
+            && out.lum.len() >= w
+            && out.log.len() >= w
+            && out.post.len() >= w;
+        if f.mode != Mode::Full || !fits {
+            return 0;
+        }
+        let p = RowPtr {
+            l: l.as_ptr(),
+            m: m.as_ptr(),
+            s: s.as_ptr(),
+            r: r.as_ptr(),
+            y: if inp.yw.is_some() {
+                std::ptr::null()
+            } else {
+                y.as_ptr()
+            },
+            yw: inp.yw.unwrap_or([0.0; 2]),
+            mask: inp.mask.as_ptr(),
+            rgb: [
+                out.rgb[0].as_mut_ptr(),
+                out.rgb[1].as_mut_ptr(),
+                out.rgb[2].as_mut_ptr(),
+            ],
+            lum: out.lum.as_mut_ptr(),
+            log: out.log.as_mut_ptr(),
+            post: out.post.as_mut_ptr(),
+        };
+        // SAFETY (whole loop): every access is at x..x + N <= w of rows at least w long.
+        unsafe {
+            let k = &K::opaque();
+            let mut ka = [
+                _mm256_loadu_ps(kappa.as_ptr()),
+                _mm256_loadu_ps(kappa.as_ptr().add(8)),
+            ];
+            let mut va = [
+                _mm256_loadu_si256(visible.as_ptr() as *const __m256i),
+                _mm256_loadu_si256(visible.as_ptr().add(8) as *const __m256i),
+            ];
+            // Blocks at 0, N, 2N, ..., the last one (when w is not a multiple of N) moved back
+            // to end at w: its first lanes are computed again, the same values stored again,
+            // and left out of the counters.
+            let mut next = 0;
+            while next < w && w >= N {
+                let x = next.min(w - N);
+                let skip = next - x;
+                let (r0, r1) = (_mm256_loadu_ps(p.r.add(x)), _mm256_loadu_ps(p.r.add(x + 8)));
+                // (No closure: it might not be inlined into the target-feature copy.)
+                let ys = if p.y.is_null() {
+                    let (a, b) = (sp(p.yw[0]), sp(p.yw[1]));
+                    [
+                        _mm256_add_ps(
+                            _mm256_mul_ps(a, _mm256_loadu_ps(p.l.add(x))),
+                            _mm256_mul_ps(b, _mm256_loadu_ps(p.m.add(x))),
+                        ),
+                        _mm256_add_ps(
+                            _mm256_mul_ps(a, _mm256_loadu_ps(p.l.add(x + 8))),
+                            _mm256_mul_ps(b, _mm256_loadu_ps(p.m.add(x + 8))),
+                        ),
+                    ]
+                } else {
+                    [_mm256_loadu_ps(p.y.add(x)), _mm256_loadu_ps(p.y.add(x + 8))]
+                };
+                let g = &f.goal;
+                let gplus = any_plus_v(&g.cones, ys[0], ys[1]);
+                let gc = cone_code(&g.cones, side_v(&g.cones, ys[0], ys[1]));
+                let gr = rod_code(side_v(&g.rods, r0, r1));
+                let mut plus = gplus || gc == B;
+                let now = match &f.now {
+                    None => None,
+                    Some(n) => {
+                        plus |= any_plus_v(&n.cones, ys[0], ys[1]);
+                        let nc = cone_code(&n.cones, side_v(&n.cones, ys[0], ys[1]));
+                        plus |= nc == B;
+                        Some((nc, rod_code(side_v(&n.rods, r0, r1))))
+                    }
+                };
+                let (kap, cnt) = if plus {
+                    fallback(f, &p, x, ys)
+                } else {
+                    disp_gc(k, f, &p, x, ys, gc, gr, now)
+                };
+                if skip == 0 {
+                    for h in 0..2 {
+                        ka[h] = _mm256_add_ps(ka[h], kap[h]);
+                        va[h] = _mm256_sub_epi32(va[h], cnt[h]);
+                    }
+                } else {
+                    let first = _mm256_set1_epi32(skip as i32 - 1);
+                    for h in 0..2 {
+                        let lane = _mm256_add_epi32(
+                            _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7),
+                            _mm256_set1_epi32(8 * h as i32),
+                        );
+                        let new = _mm256_cmpgt_epi32(lane, first);
+                        let kn = _mm256_and_ps(kap[h], _mm256_castsi256_ps(new));
+                        ka[h] = _mm256_add_ps(ka[h], kn);
+                        va[h] = _mm256_sub_epi32(va[h], _mm256_and_si256(cnt[h], new));
+                    }
+                }
+                next = x + N;
+            }
+            let x = if w >= N { w } else { 0 };
+            _mm256_storeu_ps(kappa.as_mut_ptr(), ka[0]);
+            _mm256_storeu_ps(kappa.as_mut_ptr().add(8), ka[1]);
+            _mm256_storeu_si256(visible.as_mut_ptr() as *mut __m256i, va[0]);
+            _mm256_storeu_si256(visible.as_mut_ptr().add(8) as *mut __m256i, va[1]);
+            x
+        }
+    }
+
+    /// A block by [`block`] (some lane's `s+` fires, or a cone taper that the bodies do not
+    /// take), stored into the row.
+    #[inline(never)]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn fallback(f: &Frame, p: &RowPtr, x: usize, ys: [F; 2]) -> Acc {
+        // SAFETY: as in `row`.
+        unsafe {
+            let [mut l, mut m, mut s, mut r] = [[0.0f32; N]; 4];
+            for (a, q) in [(&mut l, p.l), (&mut m, p.m), (&mut s, p.s), (&mut r, p.r)] {
+                std::ptr::copy_nonoverlapping(q.add(x), a.as_mut_ptr(), N);
+            }
+            let mut y = [0.0f32; N];
+            _mm256_storeu_ps(y.as_mut_ptr(), ys[0]);
+            _mm256_storeu_ps(y.as_mut_ptr().add(8), ys[1]);
+            let mut mask = [0u8; N];
+            std::ptr::copy_nonoverlapping(p.mask.add(x), mask.as_mut_ptr(), N);
+            let mut o = BlockOut::new();
+            block::<true>(
+                f,
+                &BlockIn {
+                    l: &l,
+                    m: &m,
+                    s: &s,
+                    r: &r,
+                    y: &y,
+                    mask: &mask,
+                },
+                &mut o,
+            );
+            for ch in 0..3 {
+                std::ptr::copy_nonoverlapping(o.rgb[ch].as_ptr(), p.rgb[ch].add(x), N);
+            }
+            std::ptr::copy_nonoverlapping(o.lum.as_ptr(), p.lum.add(x), N);
+            std::ptr::copy_nonoverlapping(o.log.as_ptr(), p.log.add(x), N);
+            std::ptr::copy_nonoverlapping(o.post.as_ptr(), p.post.add(x), N);
+            let mut acc: Acc = ([_mm256_setzero_ps(); 2], [_mm256_setzero_si256(); 2]);
+            for h in 0..2 {
+                let lg = _mm256_loadu_ps(o.log.as_ptr().add(8 * h));
+                acc.0[h] = _mm256_loadu_ps(o.kappa.as_ptr().add(8 * h));
+                acc.1[h] =
+                    _mm256_castps_si256(_mm256_cmp_ps::<_CMP_GT_OQ>(lg, sp(f32::NEG_INFINITY)));
+            }
+            acc
+        }
+    }
+
+    // The dispatch from the sides to the bodies, one level per side code.
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn disp_gc(
+        k: &K,
+        f: &Frame,
+        p: &RowPtr,
+        x: usize,
+        ys: [F; 2],
+        gc: u8,
+        gr: u8,
+        now: Option<(u8, u8)>,
+    ) -> Acc {
+        unsafe {
+            match gc {
+                A => disp_gr::<A>(k, f, p, x, ys, gr, now),
+                _ => disp_gr::<T>(k, f, p, x, ys, gr, now),
+            }
+        }
+    }
+
+    #[inline(always)]
+    unsafe fn disp_gr<const GC: u8>(
+        k: &K,
+        f: &Frame,
+        p: &RowPtr,
+        x: usize,
+        ys: [F; 2],
+        gr: u8,
+        now: Option<(u8, u8)>,
+    ) -> Acc {
+        unsafe {
+            match gr {
+                B => disp_now::<GC, B>(k, f, p, x, ys, now),
+                A => disp_now::<GC, A>(k, f, p, x, ys, now),
+                _ => disp_now::<GC, T>(k, f, p, x, ys, now),
+            }
+        }
+    }
+
+    #[inline(always)]
+    unsafe fn disp_now<const GC: u8, const GR: u8>(
+        k: &K,
+        f: &Frame,
+        p: &RowPtr,
+        x: usize,
+        ys: [F; 2],
+        now: Option<(u8, u8)>,
+    ) -> Acc {
+        unsafe {
+            match now {
+                None => body::<GC, GR, false, A, A>(k, f, p, x, ys),
+                Some((A, B)) => body::<GC, GR, true, A, B>(k, f, p, x, ys),
+                Some((A, A)) => body::<GC, GR, true, A, A>(k, f, p, x, ys),
+                Some((A, _)) => body::<GC, GR, true, A, T>(k, f, p, x, ys),
+                Some((_, B)) => body::<GC, GR, true, T, B>(k, f, p, x, ys),
+                Some((_, A)) => body::<GC, GR, true, T, A>(k, f, p, x, ys),
+                Some((_, _)) => body::<GC, GR, true, T, T>(k, f, p, x, ys),
+            }
+        }
+    }
+
+    /// One block of [`row`] with its sides fixed: goal cones `GC`, goal rods `GR`, and with
+    /// `NOW` the current rendering's `NC`, `NR` (no `s+` anywhere, `Mode::Full`). The
+    /// operations of [`block`] in the same order.
+    #[inline(always)]
+    unsafe fn body<const GC: u8, const GR: u8, const NOW: bool, const NC: u8, const NR: u8>(
+        k: &K,
+        f: &Frame,
+        p: &RowPtr,
+        x: usize,
+        ys: [F; 2],
+    ) -> Acc {
+        let (gc, gr, nc, nr) = (side_of(GC), side_of(GR), side_of(NC), side_of(NR));
+        let g = &f.goal;
+        let mut acc: Acc = unsafe { ([_mm256_setzero_ps(); 2], [_mm256_setzero_si256(); 2]) };
+        // SAFETY: as in `row`.
+        unsafe {
+            let zero = _mm256_setzero_ps();
+            for h in 0..2 {
+                let off = x + 8 * h;
+                let (l, m, s, r, y) = (
+                    _mm256_loadu_ps(p.l.add(off)),
+                    _mm256_loadu_ps(p.m.add(off)),
+                    _mm256_loadu_ps(p.s.add(off)),
+                    _mm256_loadu_ps(p.r.add(off)),
+                    ys[h],
+                );
+                let c = [
+                    _mm256_max_ps(l, zero),
+                    _mm256_max_ps(m, zero),
+                    _mm256_max_ps(s, zero),
+                ];
+                let rr = _mm256_max_ps(r, zero);
+                let den = _mm256_min_ps(_mm256_fmadd_ps(rr, sp(f.inv_h), k.one), k.max);
+                let reff = _mm256_mul_ps(rr, rcp(k, den));
+                let ycc = dot3(&f.cones.y, l, m, s);
+                let smc = minus(k, &g.cones, gc, y);
+                let smr = minus(k, &g.rods, gr, r);
+                let (pg, rl) = if GR != B {
+                    let pg = gain(k, g, &c, reff);
+                    let rl = dot_r(&g.kl, &pg, reff);
+                    (pg, rl)
+                } else {
+                    ([zero; 3], zero)
+                };
+                let mb = _mm_loadl_epi64(p.mask.add(off) as *const __m128i);
+                let keep = _mm256_castsi256_ps(_mm256_cmpeq_epi32(
+                    _mm256_cvtepu8_epi32(mb),
+                    _mm256_setzero_si256(),
+                ));
+                let lum = _mm256_and_ps(keep, times_add(rl, smr, gr, times(ycc, smc, gc)));
+                _mm256_storeu_ps(p.lum.add(off), lum);
+                let valid = _mm256_and_ps(
+                    _mm256_cmp_ps::<_CMP_GE_OQ>(lum, k.min_pos),
+                    _mm256_cmp_ps::<_CMP_LT_OQ>(lum, k.inf),
+                );
+                let lg = _mm256_mul_ps(log2(k, _mm256_max_ps(lum, k.min_pos)), k.log10_2);
+                let log = _mm256_blendv_ps(k.neg_inf, lg, valid);
+                _mm256_storeu_ps(p.log.add(off), log);
+                let (cm, km) = (&f.cones.m, &g.k);
+                for ch in 0..3 {
+                    let mut o = times(dot3(&cm[ch], l, m, s), smc, gc);
+                    if GR != B {
+                        o = times_add(dot_r(&km[ch], &pg, reff), smr, gr, o);
+                    }
+                    _mm256_storeu_ps(p.rgb[ch].add(off), _mm256_and_ps(keep, o));
+                }
+                let visible = _mm256_cmp_ps::<_CMP_GT_OQ>(lum, zero);
+                let counted = _mm256_cmp_ps::<_CMP_GT_OQ>(log, k.neg_inf);
+                let (post, kappa) = match (NOW, &f.now) {
+                    (true, Some(rd)) => {
+                        let smc_t = minus(k, &rd.cones, nc, y);
+                        let smr_t = minus(k, &rd.rods, nr, r);
+                        let rl_t = if NR == B {
+                            zero
+                        } else if f.share_gain && GR != B {
+                            rl
+                        } else {
+                            dot_r(&rd.kl, &gain(k, rd, &c, reff), reff)
+                        };
+                        let lum_t = times_add(rl_t, smr_t, nr, times(ycc, smc_t, nc));
+                        let num = _mm256_max_ps(lum_t, zero);
+                        let inv = rcp(k, _mm256_max_ps(lum, k.min_pos));
+                        let post = _mm256_and_ps(visible, _mm256_mul_ps(num, inv));
+                        (post, _mm256_and_ps(counted, post))
+                    }
+                    _ => (_mm256_and_ps(visible, k.one), _mm256_and_ps(counted, k.one)),
+                };
+                _mm256_storeu_ps(p.post.add(off), post);
+                acc.0[h] = kappa;
+                acc.1[h] = _mm256_castps_si256(counted);
+            }
+        }
+        acc
     }
 }
 
@@ -1028,13 +1527,18 @@ impl Store for LogStore<'_> {
     }
 }
 
-/// Runs the block kernel on every block of the row (a padded block for the tail) and hands
-/// each result to `sink`: the body of the row drivers below.
+/// Runs the block kernel on every block of the row from pixel `x0` (a padded block for the
+/// tail) and hands each result to `sink`: the body of the row drivers below.
 #[inline(always)]
-fn for_blocks<O: Ops, const FULL: bool, S: Store>(fr: &Frame, inp: RowIn<'_>, sink: &mut S) {
+fn for_blocks<O: Ops, const FULL: bool, S: Store>(
+    fr: &Frame,
+    inp: RowIn<'_>,
+    x0: usize,
+    sink: &mut S,
+) {
     let w = inp.mask.len();
     let mut o = BlockOut::new();
-    let mut x = 0;
+    let mut x = x0;
     let mut yc = [0.0f32; N];
     while x + N <= w {
         let [l, m, s, r] = [
@@ -1097,10 +1601,38 @@ fn for_blocks<O: Ops, const FULL: bool, S: Store>(fr: &Frame, inp: RowIn<'_>, si
 multiversion_ops! {
     /// Pass 2's kernel on one row (vector; see [`reference_row`]).
     fn full_row_simd<O>(fr: &Frame, inp: RowIn<'_>, out: &mut RowOut<'_>) -> RowAcc {
-        let mut sink = FullStore { out, visible: [0; N], kappa: [0.0; N] };
-        for_blocks::<O, true, _>(fr, inp, &mut sink);
+        // (Only the x86_64 AVX2 row writes them before the blocks.)
+        #[cfg_attr(not(target_arch = "x86_64"), allow(unused_mut))]
+        let mut visible = [0u32; N];
+        #[cfg_attr(not(target_arch = "x86_64"), allow(unused_mut))]
+        let mut kappa = [0.0f32; N];
+        #[cfg_attr(not(target_arch = "x86_64"), allow(unused_mut))]
+        let mut x = 0;
+        #[cfg(target_arch = "x86_64")]
+        if O::AVX2 && fr.sqrt {
+            // SAFETY: `O::AVX2` holds only in the AVX2 + FMA copies, run after the CPU check.
+            x = unsafe { avx2::row(fr, &inp, out, &mut visible, &mut kappa) };
+        }
+        let mut sink = FullStore { out, visible, kappa };
+        for_blocks::<O, true, _>(fr, inp, x, &mut sink);
         // A row has at most a few thousand pixels per lane's count; the lane sums of kappa
         // (each over w / N values) lose under 1e-5 relative in f32.
+        let mut acc = RowAcc::default();
+        for i in 0..N {
+            acc.visible += u64::from(sink.visible[i]);
+            acc.kappa_sum += f64::from(sink.kappa[i]);
+        }
+        acc
+    }
+}
+
+#[cfg(test)]
+multiversion_ops! {
+    /// [`full_row_simd`] by the block kernel alone ([`block`] on every block, no specialised
+    /// AVX2 row): what `render/tests.rs` checks the AVX2 row against bit for bit.
+    pub(crate) fn full_row_blocks<O>(fr: &Frame, inp: RowIn<'_>, out: &mut RowOut<'_>) -> RowAcc {
+        let mut sink = FullStore { out, visible: [0; N], kappa: [0.0; N] };
+        for_blocks::<O, true, _>(fr, inp, 0, &mut sink);
         let mut acc = RowAcc::default();
         for i in 0..N {
             acc.visible += u64::from(sink.visible[i]);
@@ -1114,7 +1646,7 @@ multiversion_ops! {
     /// Pass 1's kernel on one row of samples: `log10` of the luminance at `l(inf)` (vector;
     /// see [`reference_log_row`]).
     fn log_row_simd<O>(fr: &Frame, inp: RowIn<'_>, log: &mut [f32]) {
-        for_blocks::<O, false, _>(fr, inp, &mut LogStore(log));
+        for_blocks::<O, false, _>(fr, inp, 0, &mut LogStore(log));
     }
 }
 
@@ -1398,6 +1930,149 @@ unsafe fn encode_rows_avx2(enc: &super::encode::Encoder, lin: &[f32], out: &mut 
     }
 }
 
+/// The whole final step of one row with AVX2 (`finish_map_simd` and [`encode_rows_avx2`] in
+/// one loop, 8 pixels at a time): the codes go from registers to the interleaved bytes, with
+/// no planar linear row stored and read back. The same numbers: the same products in the
+/// same order; [`gamut_map`] per lane where some lane of the 8 is outside the cube (it
+/// leaves in-gamut pixels bit for bit unchanged); saturated pixels 1 (code 255). Returns the
+/// row's saturated pixels.
+///
+/// # Safety
+/// The CPU must have AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn finish_rgb8_avx2(
+    k: &FinishK,
+    inp: FinishIn<'_>,
+    enc: &super::encode::Encoder,
+    out: &mut [u8],
+) -> u64 {
+    use std::arch::x86_64::*;
+    let w = inp
+        .mask
+        .len()
+        .min(inp.gains.len())
+        .min(inp.post.len())
+        .min(inp.rgb[0].len())
+        .min(inp.rgb[1].len())
+        .min(inp.rgb[2].len())
+        .min(out.len() / 3);
+    let (table, shift, first) = enc.parts();
+    let mut saturated: u64;
+    let mut x = 0;
+    // SAFETY (whole block): loads read x..x + 8 <= w of rows at least w long; the 24-byte
+    // store writes 3x..3x + 24 <= 3w; every gathered index is clamped to [0, table.len() - 1].
+    unsafe {
+        let zero = _mm256_setzero_ps();
+        let one = _mm256_set1_ps(1.0);
+        let dim = _mm256_set1_ps(k.dim);
+        let one_bits = _mm256_castps_si256(one);
+        let mut sat = _mm256_setzero_si256();
+        let off = _mm256_set1_epi32(first as i32 - 1);
+        let top = _mm256_set1_epi32(table.len() as i32 - 1);
+        let zi = _mm256_setzero_si256();
+        let low_mask = _mm256_set1_epi32(((1u32 << shift) - 1) as i32);
+        let thr_mask = _mm256_set1_epi32(0x00ff_ffff);
+        let sh = _mm_cvtsi32_si128(shift as i32);
+        let tp = table.as_ptr() as *const i32;
+        // As in `encode_rows_avx2`.
+        let pick = _mm256_setr_epi8(
+            0, 1, 2, 4, 5, 6, 8, 9, 10, 12, 13, 14, -1, -1, -1, -1, 0, 1, 2, 4, 5, 6, 8, 9, 10, 12,
+            13, 14, -1, -1, -1, -1,
+        );
+        let join = _mm256_setr_epi32(0, 1, 2, 4, 5, 6, 3, 7);
+        let o = out.as_mut_ptr();
+        while x + 8 <= w {
+            let f = _mm256_mul_ps(
+                _mm256_mul_ps(
+                    _mm256_loadu_ps(inp.gains.as_ptr().add(x)),
+                    _mm256_loadu_ps(inp.post.as_ptr().add(x)),
+                ),
+                dim,
+            );
+            let mut c = [
+                _mm256_mul_ps(_mm256_loadu_ps(inp.rgb[0].as_ptr().add(x)), f),
+                _mm256_mul_ps(_mm256_loadu_ps(inp.rgb[1].as_ptr().add(x)), f),
+                _mm256_mul_ps(_mm256_loadu_ps(inp.rgb[2].as_ptr().add(x)), f),
+            ];
+            // Inside the cube where the bits of every channel, as unsigned, are at most 1.0's:
+            // +0 to 1 (negatives, -0 and NaN are above; -0, which is inside, then only takes
+            // the exact per-lane path below).
+            let top_bits = _mm256_max_epu32(
+                _mm256_castps_si256(c[0]),
+                _mm256_max_epu32(_mm256_castps_si256(c[1]), _mm256_castps_si256(c[2])),
+            );
+            let inside = _mm256_cmpeq_epi32(_mm256_min_epu32(top_bits, one_bits), top_bits);
+            if _mm256_movemask_epi8(inside) != -1 {
+                let mut a = [[0.0f32; 8]; 3];
+                for ch in 0..3 {
+                    _mm256_storeu_ps(a[ch].as_mut_ptr(), c[ch]);
+                }
+                for i in 0..8 {
+                    let m = gamut_map([a[0][i], a[1][i], a[2][i]], k.yw, true);
+                    for ch in 0..3 {
+                        a[ch][i] = m[ch];
+                    }
+                }
+                for ch in 0..3 {
+                    // Clamp to [0, 1] with NaN to 0 (max/min return their second operand on
+                    // NaN); in-cube lanes are there already, so only this path clamps.
+                    let v = _mm256_loadu_ps(a[ch].as_ptr());
+                    c[ch] = _mm256_min_ps(_mm256_max_ps(v, zero), one);
+                }
+            }
+            let mb = _mm_loadl_epi64(inp.mask.as_ptr().add(x) as *const __m128i);
+            let white = _mm256_xor_si256(
+                _mm256_cmpeq_epi32(_mm256_cvtepu8_epi32(mb), zi),
+                _mm256_set1_epi32(-1),
+            );
+            // -1 per saturated lane.
+            sat = _mm256_add_epi32(sat, white);
+            let white = _mm256_castsi256_ps(white);
+            let mut codes = [zi; 3];
+            for ch in 0..3 {
+                let v = _mm256_blendv_ps(c[ch], one, white);
+                let bits = _mm256_castps_si256(v);
+                let cc = _mm256_sub_epi32(_mm256_srl_epi32(bits, sh), off);
+                let cc = _mm256_min_epi32(_mm256_max_epi32(cc, zi), top);
+                let e = _mm256_i32gather_epi32::<4>(tp, cc);
+                let low = _mm256_and_si256(bits, low_mask);
+                let thr = _mm256_and_si256(e, thr_mask);
+                // low >= thr (both below 2^24: a signed compare is exact) is all ones: subtract.
+                let step = _mm256_cmpgt_epi32(thr, low);
+                let base = _mm256_srli_epi32::<24>(e);
+                codes[ch] = _mm256_add_epi32(_mm256_add_epi32(base, _mm256_set1_epi32(1)), step);
+            }
+            let px = _mm256_or_si256(
+                codes[0],
+                _mm256_or_si256(
+                    _mm256_slli_epi32::<8>(codes[1]),
+                    _mm256_slli_epi32::<16>(codes[2]),
+                ),
+            );
+            let packed = _mm256_permutevar8x32_epi32(_mm256_shuffle_epi8(px, pick), join);
+            _mm_storeu_si128(o.add(3 * x) as *mut __m128i, _mm256_castsi256_si128(packed));
+            _mm_storel_epi64(
+                o.add(3 * x + 16) as *mut __m128i,
+                _mm256_extracti128_si256::<1>(packed),
+            );
+            x += 8;
+        }
+        let mut lanes = [0i32; 8];
+        _mm256_storeu_si256(lanes.as_mut_ptr() as *mut __m256i, sat);
+        saturated = lanes.iter().map(|&v| u64::from(v.unsigned_abs())).sum();
+    }
+    for (i, px) in out[3 * x..3 * w].chunks_exact_mut(3).enumerate() {
+        let c = finish_pixel(k, &inp, x + i, true);
+        let white = inp.mask[x + i] != 0;
+        saturated += u64::from(white);
+        for ch in 0..3 {
+            px[ch] = enc.encode(if white { 1.0 } else { c[ch] });
+        }
+    }
+    saturated
+}
+
 /// The encoder on one row with `isa` (any but scalar; see [`encode_rows_auto`]).
 pub(crate) fn encode_rows(isa: Isa, enc: &super::encode::Encoder, lin: &[f32], out: &mut [u8]) {
     #[cfg(target_arch = "x86_64")]
@@ -1453,6 +2128,12 @@ pub(crate) fn finish_rgb8(
                 }
             }
             saturated
+        }
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2 if isa.is_supported() => {
+            let _ = lin;
+            // SAFETY: the CPU has AVX2 (checked).
+            unsafe { finish_rgb8_avx2(k, inp, enc, &mut out[..3 * w]) }
         }
         _ => {
             let lin = &mut lin[..3 * w];
