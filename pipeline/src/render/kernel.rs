@@ -565,28 +565,11 @@ mod avx2 {
     fn side(s: &ScaleF32, x: &[f32; N]) -> Side {
         // SAFETY: loads at 0..8 and 8..16 of an N = 16 array (the caller: AVX2 copies).
         unsafe {
-            let (x0, x1) = (
+            side_v(
+                s,
                 _mm256_loadu_ps(x.as_ptr()),
                 _mm256_loadu_ps(x.as_ptr().add(8)),
-            );
-            let (t0, t1) = (sp(s.t0), sp(s.t1));
-            let hi = _mm256_and_ps(
-                _mm256_cmp_ps::<_CMP_GE_OQ>(x0, t1),
-                _mm256_cmp_ps::<_CMP_GE_OQ>(x1, t1),
-            );
-            if _mm256_movemask_ps(hi) == 0xff {
-                return Side::Above;
-            }
-            // Above t0 (NaN is not).
-            let above = _mm256_or_ps(
-                _mm256_cmp_ps::<_CMP_GT_OQ>(x0, t0),
-                _mm256_cmp_ps::<_CMP_GT_OQ>(x1, t0),
-            );
-            if _mm256_movemask_ps(above) == 0 {
-                Side::Below
-            } else {
-                Side::Taper
-            }
+            )
         }
     }
 
@@ -595,12 +578,11 @@ mod avx2 {
     fn any_plus(s: &ScaleF32, x: &[f32; N]) -> bool {
         // SAFETY: as in `side`.
         unsafe {
-            let t2 = sp(s.t2);
-            let ge = _mm256_or_ps(
-                _mm256_cmp_ps::<_CMP_GE_OQ>(_mm256_loadu_ps(x.as_ptr()), t2),
-                _mm256_cmp_ps::<_CMP_GE_OQ>(_mm256_loadu_ps(x.as_ptr().add(8)), t2),
-            );
-            _mm256_movemask_ps(ge) != 0
+            any_plus_v(
+                s,
+                _mm256_loadu_ps(x.as_ptr()),
+                _mm256_loadu_ps(x.as_ptr().add(8)),
+            )
         }
     }
 
@@ -1037,6 +1019,7 @@ mod avx2 {
             if _mm256_movemask_ps(hi) == 0xff {
                 return Side::Above;
             }
+            // Above t0 (NaN is not).
             let above = _mm256_or_ps(
                 _mm256_cmp_ps::<_CMP_GT_OQ>(x0, t0),
                 _mm256_cmp_ps::<_CMP_GT_OQ>(x1, t0),
@@ -1865,6 +1848,99 @@ multiversion! {
     }
 }
 
+/// The encoder's table in AVX2 registers: 8 codes from 8 linear values in [0, 1] with one
+/// gather ([`super::encode::Encoder::encode`]'s table and step), and 8 pixels' three codes
+/// stored as 24 interleaved bytes. Shared by [`encode_rows_avx2`] and [`finish_rgb8_avx2`].
+#[cfg(target_arch = "x86_64")]
+#[derive(Clone, Copy)]
+struct Avx2Codes {
+    off: std::arch::x86_64::__m256i,
+    top: std::arch::x86_64::__m256i,
+    low_mask: std::arch::x86_64::__m256i,
+    thr_mask: std::arch::x86_64::__m256i,
+    sh: std::arch::x86_64::__m128i,
+    table: *const i32,
+    /// Bytes 0-2 of each of the four pixels of a 128-bit lane to the lane's first 12.
+    pick: std::arch::x86_64::__m256i,
+    /// The two lanes' 12 bytes to the first 24.
+    join: std::arch::x86_64::__m256i,
+}
+
+#[cfg(target_arch = "x86_64")]
+impl Avx2Codes {
+    /// # Safety
+    /// The CPU must have AVX2; `enc` outlives every use (the table is read through a pointer).
+    #[inline(always)]
+    unsafe fn new(enc: &super::encode::Encoder) -> Avx2Codes {
+        use std::arch::x86_64::*;
+        let (table, shift, first) = enc.parts();
+        unsafe {
+            Avx2Codes {
+                off: _mm256_set1_epi32(first as i32 - 1),
+                top: _mm256_set1_epi32(table.len() as i32 - 1),
+                low_mask: _mm256_set1_epi32(((1u32 << shift) - 1) as i32),
+                thr_mask: _mm256_set1_epi32(0x00ff_ffff),
+                sh: _mm_cvtsi32_si128(shift as i32),
+                table: table.as_ptr() as *const i32,
+                pick: _mm256_setr_epi8(
+                    0, 1, 2, 4, 5, 6, 8, 9, 10, 12, 13, 14, -1, -1, -1, -1, 0, 1, 2, 4, 5, 6, 8, 9,
+                    10, 12, 13, 14, -1, -1, -1, -1,
+                ),
+                join: _mm256_setr_epi32(0, 1, 2, 4, 5, 6, 3, 7),
+            }
+        }
+    }
+
+    /// The codes of 8 values already in [0, 1] (every gathered index is clamped to the table).
+    ///
+    /// # Safety
+    /// The CPU must have AVX2.
+    #[inline(always)]
+    unsafe fn code(&self, v: std::arch::x86_64::__m256) -> std::arch::x86_64::__m256i {
+        use std::arch::x86_64::*;
+        unsafe {
+            let bits = _mm256_castps_si256(v);
+            let zi = _mm256_setzero_si256();
+            let c = _mm256_sub_epi32(_mm256_srl_epi32(bits, self.sh), self.off);
+            let c = _mm256_min_epi32(_mm256_max_epi32(c, zi), self.top);
+            let e = _mm256_i32gather_epi32::<4>(self.table, c);
+            let low = _mm256_and_si256(bits, self.low_mask);
+            let thr = _mm256_and_si256(e, self.thr_mask);
+            // low >= thr (both below 2^24: a signed compare is exact) is all ones: subtract.
+            let step = _mm256_cmpgt_epi32(thr, low);
+            let base = _mm256_srli_epi32::<24>(e);
+            _mm256_add_epi32(_mm256_add_epi32(base, _mm256_set1_epi32(1)), step)
+        }
+    }
+
+    /// Stores 8 pixels' codes as 24 interleaved bytes R, G, B at `dst`.
+    ///
+    /// # Safety
+    /// The CPU must have AVX2; `dst` is valid for 24 bytes of writes.
+    #[inline(always)]
+    unsafe fn store(
+        &self,
+        r: std::arch::x86_64::__m256i,
+        g: std::arch::x86_64::__m256i,
+        b: std::arch::x86_64::__m256i,
+        dst: *mut u8,
+    ) {
+        use std::arch::x86_64::*;
+        unsafe {
+            let px = _mm256_or_si256(
+                r,
+                _mm256_or_si256(_mm256_slli_epi32::<8>(g), _mm256_slli_epi32::<16>(b)),
+            );
+            let packed = _mm256_permutevar8x32_epi32(_mm256_shuffle_epi8(px, self.pick), self.join);
+            _mm_storeu_si128(dst as *mut __m128i, _mm256_castsi256_si128(packed));
+            _mm_storel_epi64(
+                dst.add(16) as *mut __m128i,
+                _mm256_extracti128_si256::<1>(packed),
+            );
+        }
+    }
+}
+
 /// [`encode_rows_auto`] with AVX2: per 8 pixels and channel one gather from the table, the
 /// three codes packed into 24 interleaved bytes by one byte shuffle and one lane permute.
 ///
@@ -1875,57 +1951,22 @@ multiversion! {
 unsafe fn encode_rows_avx2(enc: &super::encode::Encoder, lin: &[f32], out: &mut [u8]) {
     use std::arch::x86_64::*;
     let w = (out.len() / 3).min(lin.len() / 3);
-    let (table, shift, first) = enc.parts();
     let (l0, rest) = lin.split_at(w);
     let (l1, l2) = rest.split_at(w);
     let mut x = 0;
     // SAFETY (whole block): loads read x..x + 8 <= w of rows w long; the 24-byte store writes
-    // 3x..3x + 24 <= 3w; every gathered index is clamped to [0, table.len() - 1].
+    // 3x..3x + 24 <= 3w.
     unsafe {
-        let zero = _mm256_setzero_ps();
-        let one = _mm256_set1_ps(1.0);
-        let off = _mm256_set1_epi32(first as i32 - 1);
-        let top = _mm256_set1_epi32(table.len() as i32 - 1);
-        let zi = _mm256_setzero_si256();
-        let low_mask = _mm256_set1_epi32(((1u32 << shift) - 1) as i32);
-        let thr_mask = _mm256_set1_epi32(0x00ff_ffff);
-        let sh = _mm_cvtsi32_si128(shift as i32);
-        let tp = table.as_ptr() as *const i32;
-        // Bytes 0-2 of each of the four pixels of a 128-bit lane to the lane's first 12.
-        let pick = _mm256_setr_epi8(
-            0, 1, 2, 4, 5, 6, 8, 9, 10, 12, 13, 14, -1, -1, -1, -1, 0, 1, 2, 4, 5, 6, 8, 9, 10, 12,
-            13, 14, -1, -1, -1, -1,
-        );
-        let join = _mm256_setr_epi32(0, 1, 2, 4, 5, 6, 3, 7);
-        let code = |v: __m256| -> __m256i {
-            // Clamp to [0, 1] with NaN to 0 (max/min return their second operand on NaN).
-            let v = _mm256_min_ps(_mm256_max_ps(v, zero), one);
-            let bits = _mm256_castps_si256(v);
-            let c = _mm256_sub_epi32(_mm256_srl_epi32(bits, sh), off);
-            let c = _mm256_min_epi32(_mm256_max_epi32(c, zi), top);
-            let e = _mm256_i32gather_epi32::<4>(tp, c);
-            let low = _mm256_and_si256(bits, low_mask);
-            let thr = _mm256_and_si256(e, thr_mask);
-            // low >= thr (both below 2^24: a signed compare is exact) is all ones: subtract.
-            let step = _mm256_cmpgt_epi32(thr, low);
-            let base = _mm256_srli_epi32::<24>(e);
-            _mm256_add_epi32(_mm256_add_epi32(base, _mm256_set1_epi32(1)), step)
-        };
+        let codes = Avx2Codes::new(enc);
+        let (zero, one) = (_mm256_setzero_ps(), _mm256_set1_ps(1.0));
+        // Clamp to [0, 1] with NaN to 0 (max/min return their second operand on NaN).
+        let code = |v: __m256| codes.code(_mm256_min_ps(_mm256_max_ps(v, zero), one));
         let o = out.as_mut_ptr();
         while x + 8 <= w {
             let r = code(_mm256_loadu_ps(l0.as_ptr().add(x)));
             let g = code(_mm256_loadu_ps(l1.as_ptr().add(x)));
             let b = code(_mm256_loadu_ps(l2.as_ptr().add(x)));
-            let px = _mm256_or_si256(
-                r,
-                _mm256_or_si256(_mm256_slli_epi32::<8>(g), _mm256_slli_epi32::<16>(b)),
-            );
-            let packed = _mm256_permutevar8x32_epi32(_mm256_shuffle_epi8(px, pick), join);
-            _mm_storeu_si128(o.add(3 * x) as *mut __m128i, _mm256_castsi256_si128(packed));
-            _mm_storel_epi64(
-                o.add(3 * x + 16) as *mut __m128i,
-                _mm256_extracti128_si256::<1>(packed),
-            );
+            codes.store(r, g, b, o.add(3 * x));
             x += 8;
         }
     }
@@ -1963,30 +2004,18 @@ unsafe fn finish_rgb8_avx2(
         .min(inp.rgb[1].len())
         .min(inp.rgb[2].len())
         .min(out.len() / 3);
-    let (table, shift, first) = enc.parts();
     let mut saturated: u64;
     let mut x = 0;
     // SAFETY (whole block): loads read x..x + 8 <= w of rows at least w long; the 24-byte
-    // store writes 3x..3x + 24 <= 3w; every gathered index is clamped to [0, table.len() - 1].
+    // store writes 3x..3x + 24 <= 3w; `Avx2Codes::code` clamps every gathered index.
     unsafe {
         let zero = _mm256_setzero_ps();
         let one = _mm256_set1_ps(1.0);
         let dim = _mm256_set1_ps(k.dim);
         let one_bits = _mm256_castps_si256(one);
         let mut sat = _mm256_setzero_si256();
-        let off = _mm256_set1_epi32(first as i32 - 1);
-        let top = _mm256_set1_epi32(table.len() as i32 - 1);
         let zi = _mm256_setzero_si256();
-        let low_mask = _mm256_set1_epi32(((1u32 << shift) - 1) as i32);
-        let thr_mask = _mm256_set1_epi32(0x00ff_ffff);
-        let sh = _mm_cvtsi32_si128(shift as i32);
-        let tp = table.as_ptr() as *const i32;
-        // As in `encode_rows_avx2`.
-        let pick = _mm256_setr_epi8(
-            0, 1, 2, 4, 5, 6, 8, 9, 10, 12, 13, 14, -1, -1, -1, -1, 0, 1, 2, 4, 5, 6, 8, 9, 10, 12,
-            13, 14, -1, -1, -1, -1,
-        );
-        let join = _mm256_setr_epi32(0, 1, 2, 4, 5, 6, 3, 7);
+        let codes = Avx2Codes::new(enc);
         let o = out.as_mut_ptr();
         while x + 8 <= w {
             let f = _mm256_mul_ps(
@@ -2035,33 +2064,8 @@ unsafe fn finish_rgb8_avx2(
             // -1 per saturated lane.
             sat = _mm256_add_epi32(sat, white);
             let white = _mm256_castsi256_ps(white);
-            let mut codes = [zi; 3];
-            for ch in 0..3 {
-                let v = _mm256_blendv_ps(c[ch], one, white);
-                let bits = _mm256_castps_si256(v);
-                let cc = _mm256_sub_epi32(_mm256_srl_epi32(bits, sh), off);
-                let cc = _mm256_min_epi32(_mm256_max_epi32(cc, zi), top);
-                let e = _mm256_i32gather_epi32::<4>(tp, cc);
-                let low = _mm256_and_si256(bits, low_mask);
-                let thr = _mm256_and_si256(e, thr_mask);
-                // low >= thr (both below 2^24: a signed compare is exact) is all ones: subtract.
-                let step = _mm256_cmpgt_epi32(thr, low);
-                let base = _mm256_srli_epi32::<24>(e);
-                codes[ch] = _mm256_add_epi32(_mm256_add_epi32(base, _mm256_set1_epi32(1)), step);
-            }
-            let px = _mm256_or_si256(
-                codes[0],
-                _mm256_or_si256(
-                    _mm256_slli_epi32::<8>(codes[1]),
-                    _mm256_slli_epi32::<16>(codes[2]),
-                ),
-            );
-            let packed = _mm256_permutevar8x32_epi32(_mm256_shuffle_epi8(px, pick), join);
-            _mm_storeu_si128(o.add(3 * x) as *mut __m128i, _mm256_castsi256_si128(packed));
-            _mm_storel_epi64(
-                o.add(3 * x + 16) as *mut __m128i,
-                _mm256_extracti128_si256::<1>(packed),
-            );
+            let code = |ch: usize| codes.code(_mm256_blendv_ps(c[ch], one, white));
+            codes.store(code(0), code(1), code(2), o.add(3 * x));
             x += 8;
         }
         let mut lanes = [0i32; 8];

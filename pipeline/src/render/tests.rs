@@ -425,6 +425,15 @@ fn evening(w: usize, h: usize) -> (Rgbp<f32>, Plane<f32>, Plane<u8>) {
     (lmsr, y, mask)
 }
 
+/// Gives the current rendering of `k` (if any) a pupil `factor` times the goal's: the renderer
+/// always gives both one pupil, so this is how the tests reach the kernels' unshared path.
+fn own_pupil(k: &mut Kernel, params: &PurkinjeParams, factor: f64) {
+    if let Some(n) = k.now.as_mut() {
+        let area = f64::from(n.purkinje.area) * factor;
+        n.purkinje = PurkinjeF32::new(params, area).unwrap();
+    }
+}
+
 /// The benchmark's view: a viewer still dark-adapting toward the goal (both renderings).
 fn adapting_view() -> View {
     View {
@@ -782,9 +791,8 @@ fn vector_kernels_match_the_per_pixel_reference_on_random_inputs() {
         // The renderer gives both renderings one pupil, so they share the gain control; every
         // third adapting case gives the current rendering a pupil of its own by hand, so the
         // kernels' unshared path is checked too.
-        if let (Some(n), 3) = (k.now.as_mut(), case % 6) {
-            let area = f64::from(n.purkinje.area) * 10f64.powf(f64::from(rng.unit()) - 0.5);
-            n.purkinje = PurkinjeF32::new(&purkinje, area).unwrap();
+        if case % 6 == 3 {
+            own_pupil(&mut k, &purkinje, 10f64.powf(f64::from(rng.unit()) - 0.5));
         }
         let fr = kernel::Frame::new(&k);
         let inp = kernel::RowIn {
@@ -953,7 +961,12 @@ fn avx2_row_bodies_give_the_block_kernels_bits() {
             ..RenderSettings::default()
         };
         let r = Renderer::new(w, 1, DisplayParams::default(), settings).unwrap();
-        let k = r.kernel(&View { now, goal }, d.reference_gains()).unwrap();
+        let mut k = r.kernel(&View { now, goal }, d.reference_gains()).unwrap();
+        // The renderer gives both renderings one pupil (a shared gain control); every fifth
+        // case gives the current rendering a pupil of its own by hand, for the unshared bodies.
+        if case % 5 == 3 {
+            own_pupil(&mut k, &PurkinjeParams::default(), 0.3);
+        }
         let fr = kernel::Frame::new(&k);
         let inp = kernel::RowIn {
             lmsry: [&p[0], &p[1], &p[2], &p[3], &p[4]],
