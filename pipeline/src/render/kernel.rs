@@ -1353,6 +1353,8 @@ mod avx2 {
                     _mm256_loadu_ps(p.r.add(off)),
                     ys[h],
                 );
+                // `block`'s prologue, written out again: as one shared `#[inline(always)]`
+                // helper it cost 1.0 instruction per pixel more in `mesopic bench` (callgrind).
                 let c = [
                     _mm256_max_ps(l, zero),
                     _mm256_max_ps(m, zero),
