@@ -13,7 +13,8 @@ pub enum Isa {
     Scalar,
     /// x86_64 SSE4.1 (128-bit lanes).
     Sse41,
-    /// x86_64 AVX2 (256-bit lanes).
+    /// x86_64 AVX2 with FMA (256-bit lanes; the kernels use both, and every CPU with AVX2
+    /// since Haswell and Zen has FMA).
     Avx2,
     /// aarch64 NEON (128-bit lanes; always present on aarch64).
     Neon,
@@ -24,7 +25,7 @@ impl Isa {
     pub fn detect() -> Isa {
         #[cfg(target_arch = "x86_64")]
         {
-            if std::arch::is_x86_feature_detected!("avx2") {
+            if Isa::Avx2.is_supported() {
                 return Isa::Avx2;
             }
             if std::arch::is_x86_feature_detected!("sse4.1") {
@@ -46,7 +47,10 @@ impl Isa {
             #[cfg(target_arch = "x86_64")]
             Isa::Sse41 => std::arch::is_x86_feature_detected!("sse4.1"),
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx2 => std::arch::is_x86_feature_detected!("avx2"),
+            Isa::Avx2 => {
+                std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+            }
             #[cfg(target_arch = "aarch64")]
             Isa::Neon => true,
             #[allow(unreachable_patterns)]

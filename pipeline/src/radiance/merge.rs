@@ -32,6 +32,12 @@
 //! the mask. The same source is compiled for the baseline target ([`Isa::Scalar`], the
 //! reference) and with SSE4.1 / AVX2 enabled, selected by the merger's [`Isa`]; without
 //! `mul_add` they give the same bits. Row bands run in parallel (see `bands`).
+//!
+//! The common case of the fused pass (every channel linear, 1-4 exposures, the matrix wanted)
+//! has its own AVX2 row kernel, `all_channels`: the four channels and the matrix of 8 pixels in
+//! registers, sums and matrix steps as FMAs. Its L, M, S, R, Y differ from the scalar
+//! reference's by at most `1e-6 sum_i |k_i m_i|` (measured: 0.24 of that), its mask not at all
+//! (`radiance/tests.rs`); 25.4 -> 20.9 instructions per pixel (docs/perf.md).
 //! [`HdrMerger::merge_lmsr`] fuses the merge with the RGBP -> LMSR matrix per chunk, so the
 //! RGBP radiance never goes to memory.
 
@@ -44,12 +50,19 @@ use crate::radiance::bands;
 use crate::radiance::response::{hat_weight, Linearisation, Response};
 use crate::radiance::window::{ExposureWindow, MAX_EXPOSURES};
 
+#[cfg(target_arch = "x86_64")]
+mod all_channels;
+
 /// Pixels per inner-loop chunk. Why 768: each chunk pays about 1000 instructions of slicing
 /// and dispatch for its 4 channels, which at 256 pixels had cost 4 instructions per pixel
 /// (docs/perf.md; 1320-pixel rows now take 2 chunks instead of 6), while the merged channels
 /// and flags of a chunk (24 KiB; 36 KiB with LUT channels' gathered values) stay in L1 (48
 /// KiB per core here) or at worst L2 next to the input rows.
 const CHUNK: usize = 768;
+
+/// Pixels per block of the AVX2 all-channel merge ([`all_channels`]): one vector of f32.
+#[cfg(target_arch = "x86_64")]
+const LANES: usize = 8;
 
 /// The mask bit of channel `c` (R = 1, G = 2, B = 4, P = 8): set when no exposure measured that
 /// channel and at least one saturated it.
@@ -448,7 +461,7 @@ fn run_job_isa(isa: Isa, job: &mut Job<'_>, inp: &Inputs<'_>, s: &mut MergeScrat
         Isa::Sse41 => unsafe { x86::run_job_sse41(job, inp, s) },
         // Scalar is the reference: the same source compiled for the baseline target (on
         // aarch64 that already includes NEON, so `Neon` runs it too).
-        _ => run_job(job, inp, s),
+        _ => run_job(job, inp, s, false),
     }
 }
 
@@ -460,18 +473,21 @@ mod x86 {
 
     #[target_feature(enable = "avx2")]
     pub(super) unsafe fn run_job_avx2(job: &mut Job<'_>, inp: &Inputs<'_>, s: &mut MergeScratch) {
-        run_job(job, inp, s)
+        run_job(job, inp, s, true)
     }
 
     #[target_feature(enable = "sse4.1")]
     pub(super) unsafe fn run_job_sse41(job: &mut Job<'_>, inp: &Inputs<'_>, s: &mut MergeScratch) {
-        run_job(job, inp, s)
+        run_job(job, inp, s, false)
     }
 }
 
-/// Merges one band, chunk by chunk.
+/// Merges one band, chunk by chunk. `avx2`: the CPU has AVX2 (true from `run_job_avx2`
+/// only), so a chunk of linear channels with the matrix takes `all_channels` (x86_64).
 #[inline(always)]
-fn run_job(job: &mut Job<'_>, inp: &Inputs<'_>, scratch: &mut MergeScratch) {
+fn run_job(job: &mut Job<'_>, inp: &Inputs<'_>, scratch: &mut MergeScratch, avx2: bool) {
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = avx2;
     let w = inp.width;
     let rows = job.mask.len() / w;
     let MergeScratch {
@@ -481,14 +497,26 @@ fn run_job(job: &mut Job<'_>, inp: &Inputs<'_>, scratch: &mut MergeScratch) {
     } = scratch;
     for r in 0..rows {
         let y = job.y0 + r;
+        #[cfg(target_arch = "x86_64")]
+        if let (true, Some(k)) = (avx2, all_channels::applies(inp)) {
+            let o = r * w;
+            let out = job.out.each_mut().map(|p| &mut p[o..o + w]);
+            let lum = job.lum.as_deref_mut().map(|l| &mut l[o..o + w]);
+            let mask = &mut job.mask[o..o + w];
+            // SAFETY: `avx2` is only true in `run_job_avx2`, reached with `Isa::Avx2`, which
+            // `with_isa` admits only on a CPU with AVX2 and FMA.
+            job.saturated +=
+                unsafe { all_channels::merge_row(inp, k, y, out, lum, mask, &mut flags[0]) };
+            continue;
+        }
         let mut x0 = 0;
         while x0 < w {
             let len = CHUNK.min(w - x0);
+            let o = r * w + x0;
             let mut any = false;
             for (c, (m, f)) in merged.iter_mut().zip(flags.iter_mut()).enumerate() {
                 any |= merge_channel(c, inp, y, x0, &mut m[..len], &mut f[..len], lins);
             }
-            let o = r * w + x0;
             let [m0, m1, m2, m3] = &*merged;
             let m = [&m0[..len], &m1[..len], &m2[..len], &m3[..len]];
             let out = job.out.each_mut().map(|p| &mut p[o..o + len]);
@@ -520,6 +548,14 @@ fn run_job(job: &mut Job<'_>, inp: &Inputs<'_>, scratch: &mut MergeScratch) {
             x0 += len;
         }
     }
+}
+
+/// One matrix row on a pixel's merged R, G, B, P, in the order of `color::transform_rows`
+/// (so the same bits).
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn dot(k: [f32; 4], m: [f32; 4]) -> f32 {
+    k[0] * m[0] + k[1] * m[1] + k[2] * m[2] + k[3] * m[3]
 }
 
 /// Merges channel `c` of pixels `x0 .. x0 + out.len()` of row `y` into `out` and writes

@@ -483,6 +483,40 @@ fn bad_brackets_and_outputs_are_errors_with_clear_messages() {
     assert!(HdrMerger::new(0).is_err());
 }
 
+/// The worst difference of `got` (L, M, S, R and Y) from `want`, in units of the bound the
+/// AVX2 all-channel merge (`merge/all_channels.rs`, FMA) must keep: `1e-6 sum_i |k_i m_i|` with
+/// `m` the merged R, G, B, P (`rgbp`) and `k` the matrix row. Why that bound: each of the <= 4
+/// sums of the merge and the 4 steps of the matrix rounds once less or differently with FMA,
+/// at most 2^-24 of the terms' magnitude each; 13 of them (4 exposures) are 7.7e-7. 0 where the
+/// bits are equal.
+fn lmsr_error(
+    t: &ColorTransform,
+    rgbp: &Rgbp<f32>,
+    got: &Rgbp<f32>,
+    got_y: &Plane<f32>,
+    want: &Rgbp<f32>,
+    want_y: &Plane<f32>,
+) -> f64 {
+    let k = t.coeffs().0;
+    let mut worst = 0.0f64;
+    for i in 0..rgbp.planes[0].data().len() {
+        let m: [f64; 4] = std::array::from_fn(|c| rgbp.planes[c].data()[i] as f64);
+        for (e, ke) in k.iter().enumerate() {
+            let (g, w) = if e < 4 {
+                (got.planes[e].data()[i], want.planes[e].data()[i])
+            } else {
+                (got_y.data()[i], want_y.data()[i])
+            };
+            if g == w {
+                continue;
+            }
+            let scale: f64 = ke.iter().zip(&m).map(|(&k, m)| (k as f64 * m).abs()).sum();
+            worst = worst.max((g as f64 - w as f64).abs() / (1e-6 * scale));
+        }
+    }
+    worst
+}
+
 #[test]
 fn fused_merge_lmsr_equals_merge_then_matrix_and_parallel_equals_serial() {
     let scene = Scene::spanning_1e5(300, 13, 3);
@@ -497,6 +531,7 @@ fn fused_merge_lmsr_equals_merge_then_matrix_and_parallel_equals_serial() {
     let mut lmsr = Rgbp::new(w, h);
     let mut y = Plane::new(w, h);
     t.apply(&rgbp, &mut lmsr, &mut y).unwrap();
+    let mut serial_lmsr: Option<(Rgbp<f32>, Plane<f32>)> = None;
     for threads in [1, 2, 4] {
         let merger = HdrMerger::new(threads).unwrap();
         let mut rgbp2 = Rgbp::new(w, h);
@@ -513,9 +548,17 @@ fn fused_merge_lmsr_equals_merge_then_matrix_and_parallel_equals_serial() {
         assert_eq!(rgbp2, rgbp, "bands change nothing, bit for bit");
         assert_eq!(mask2, mask);
         assert_eq!(mask3, mask);
-        // The fused pass runs the matrix in the order of `ColorTransform::apply`: same bits.
-        assert_eq!(lmsr2, lmsr, "threads {threads}");
-        assert_eq!(y2, y, "threads {threads}");
+        // The fused pass runs the matrix in the order of `ColorTransform::apply`: the same bits
+        // without FMA, within FMA's rounding on AVX2 (`merge/all_channels.rs`).
+        let worst = lmsr_error(&t, &rgbp, &lmsr2, &y2, &lmsr, &y);
+        assert!(worst <= 1.0, "threads {threads}: {worst} of the bound");
+        match &serial_lmsr {
+            None => serial_lmsr = Some((lmsr2.clone(), y2.clone())),
+            Some((l, yy)) => {
+                assert_eq!(&lmsr2, l, "threads {threads}: bands change nothing");
+                assert_eq!(&y2, yy, "threads {threads}: bands change nothing");
+            }
+        }
         // Without the Y plane: the same L, M, S, R and mask, bit for bit.
         let mut lmsr3 = Rgbp::new(w, h);
         let mut mask4 = Plane::new(w, h);
@@ -524,7 +567,7 @@ fn fused_merge_lmsr_equals_merge_then_matrix_and_parallel_equals_serial() {
                 .merge_lmsr_without_y(&win, &resp, &t, &mut lmsr3, &mut mask4)
                 .unwrap();
         });
-        assert_eq!(lmsr3, lmsr, "without y, threads {threads}");
+        assert_eq!(lmsr3, lmsr2, "without y, threads {threads}");
         assert_eq!(mask4, mask);
     }
 }
@@ -586,6 +629,78 @@ fn every_isa_and_window_length_gives_the_reference_bit_for_bit() {
                 merger.merge(&win, resp, &mut got, &mut mask).unwrap();
                 assert_eq!(got, want, "{isa} len {len}");
                 assert_eq!(mask, want_mask, "{isa} len {len}");
+            }
+        }
+    }
+}
+
+#[test]
+fn merge_lmsr_gives_the_scalar_bits_on_every_isa_and_window_length() {
+    // The AVX2 build merges linear windows of 1-4 exposures with the matrix in one loop, with
+    // FMA (`merge/all_channels.rs`): its L, M, S, R, Y must be within FMA's rounding of the
+    // scalar build's and its mask the same, also where pixels are saturated in every exposure
+    // (the fix-up after the loop) and in the last pixels of a row (270 = 33 blocks of 8 + 6).
+    // Every other case (SSE4.1, NEON, LUT windows, 5-6 exposures) runs the channel-by-channel
+    // path: the scalar build's bits.
+    let scene = Scene::spanning_1e5(270, 5, 11);
+    let t = ColorTransform::new(Mat4::PAPER_A, 0.01).unwrap();
+    let lut = Response::from_luts(
+        MAX12,
+        std::array::from_fn(|c| {
+            (0..=MAX12)
+                .map(|z| z as f32 * (1.0 + 0.1 * c as f32))
+                .collect()
+        }),
+    )
+    .unwrap();
+    let linear = Response::linear(MAX12).unwrap();
+    let (w, h) = (scene.w, scene.h);
+    for len in 1..=6 {
+        let mut win = ExposureWindow::new(w, h, len).unwrap();
+        for n in 0..len {
+            let te = 0.039 * 6f64.powi(n as i32);
+            win.push(&scene.expose(te, 1.0, &|x| x), meta(n as u64, te, 1.0))
+                .unwrap();
+        }
+        for resp in [&linear, &lut] {
+            let run = |isa: Isa| {
+                let merger = HdrMerger::new(1).unwrap().with_isa(isa).unwrap();
+                let (mut lmsr, mut y, mut mask) =
+                    (Rgbp::new(w, h), Plane::new(w, h), Plane::new(w, h));
+                let rep = merger
+                    .merge_lmsr(&win, resp, &t, &mut lmsr, &mut y, &mut mask)
+                    .unwrap();
+                let (mut lmsr2, mut mask2) = (Rgbp::new(w, h), Plane::new(w, h));
+                merger
+                    .merge_lmsr_without_y(&win, resp, &t, &mut lmsr2, &mut mask2)
+                    .unwrap();
+                assert_eq!(lmsr2, lmsr, "{isa} len {len}: without Y");
+                assert_eq!(mask2, mask, "{isa} len {len}: without Y");
+                (lmsr, y, mask, rep.saturated_pixels)
+            };
+            let want = run(Isa::Scalar);
+            // Saturated in every exposure: the 5% of pixels brighter than any frame holds
+            // (their channels), in every window.
+            assert!(want.3 > w * h / 50, "len {len}: {} saturated", want.3);
+            let mut rgbp = Rgbp::new(w, h);
+            let scalar = HdrMerger::new(1).unwrap().with_isa(Isa::Scalar).unwrap();
+            scalar
+                .merge(&win, resp, &mut rgbp, &mut Plane::new(w, h))
+                .unwrap();
+            for isa in Isa::all_supported() {
+                let got = run(isa);
+                let fma = isa == Isa::Avx2 && std::ptr::eq(resp, &linear) && len <= 4;
+                if fma {
+                    let worst = lmsr_error(&t, &rgbp, &got.0, &got.1, &want.0, &want.1);
+                    eprintln!("{isa} len {len}: worst difference {worst:.3} of the bound");
+                    assert!(worst <= 1.0, "{isa} len {len}: {worst} of the bound");
+                    assert!(worst > 0.0, "{isa} len {len}: FMA should round differently");
+                } else {
+                    assert_eq!(got.0, want.0, "{isa} len {len}: L, M, S, R");
+                    assert_eq!(got.1, want.1, "{isa} len {len}: Y");
+                }
+                assert_eq!(got.2, want.2, "{isa} len {len}: mask");
+                assert_eq!(got.3, want.3, "{isa} len {len}: saturated count");
             }
         }
     }
