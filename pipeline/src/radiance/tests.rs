@@ -635,7 +635,7 @@ fn every_isa_and_window_length_gives_the_reference_bit_for_bit() {
 }
 
 #[test]
-fn merge_lmsr_gives_the_scalar_bits_on_every_isa_and_window_length() {
+fn merge_lmsr_matches_the_scalar_reference_on_every_isa_and_window_length() {
     // The AVX2 build merges linear windows of 1-4 exposures with the matrix in one loop, with
     // FMA (`merge/all_channels.rs`): its L, M, S, R, Y must be within FMA's rounding of the
     // scalar build's and its mask the same, also where pixels are saturated in every exposure
