@@ -40,6 +40,18 @@ pub fn impulse_pixel(m: &MosaicView, layout: &Layout, filter: bool, x: usize, y:
 /// The offsets of one neighbour set, and which columns (0xFFFF/0 over the full width) use it.
 type NeighbourSet = (heapless::Vec<(i8, i8), MAX_NEIGHBOURS>, Vec<u16>);
 
+/// The farthest a neighbour lies from its sample on either axis ([`Layout::neighbours`]: rings
+/// up to 4 away and axial sites up to a tile, at most 4, away).
+const MAX_REACH: usize = 4;
+
+// The AVX2 clamp is compiled for every set size `1..=MAX_NEIGHBOURS` (the arms of `by_count!`
+// in `impulse_rows` list them).
+const _: () = assert!(MAX_NEIGHBOURS == 12);
+
+/// A border column and the neighbours of its set that stay inside the image's columns, each as
+/// (row `y + dy` as an index `dy + MAX_REACH` into the rows within reach, column `x + dx`).
+type BorderColumn = (usize, heapless::Vec<(u8, usize), MAX_NEIGHBOURS>);
+
 /// For each row phase, the distinct neighbour sets of its columns and which columns use each.
 pub struct ImpulseRows {
     n: usize,
@@ -47,6 +59,10 @@ pub struct ImpulseRows {
     reach: usize,
     /// Per row phase: (offsets, column select mask 0xFFFF/0 over the full width).
     sets: Vec<Vec<NeighbourSet>>,
+    /// Per row phase: the `reach` columns at each side, which the vector kernel leaves out,
+    /// with their neighbours' offsets already filtered by column (as the reference leaves out
+    /// neighbours outside the image), so the per-pixel loop only tests rows.
+    border: Vec<Vec<BorderColumn>>,
 }
 
 impl ImpulseRows {
@@ -76,11 +92,31 @@ impl ImpulseRows {
             }
             sets.push(row_sets);
         }
+        let border = (0..n)
+            .map(|py| {
+                let cols =
+                    (0..reach.min(width)).chain(width.saturating_sub(reach).max(reach)..width);
+                cols.map(|x| {
+                    let offs = &layout.neighbours[py * n + x % n];
+                    let at = |&(dx, dy): &(i8, i8)| {
+                        let sx = x as isize + dx as isize;
+                        let ri = (dy as isize + MAX_REACH as isize) as u8;
+                        (0..width as isize)
+                            .contains(&sx)
+                            .then_some((ri, sx as usize))
+                    };
+                    (x, offs.iter().filter_map(at).collect())
+                })
+                .collect()
+            })
+            .collect();
+        assert!(reach <= MAX_REACH, "neighbours {reach} away");
         ImpulseRows {
             n,
             width,
             reach,
             sets,
+            border,
         }
     }
 }
@@ -153,6 +189,72 @@ multiversion! {
     }
 }
 
+/// The impulse clamp of one neighbour set with AVX2 intrinsics, for the exact set size `K`
+/// (the portable body pads sets to 4, 8 or 12 rows, and with 12 LLVM keeps one bounds check
+/// per row and block).
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use super::L;
+    use std::arch::x86_64::*;
+
+    /// [`super::clamp_set_body`] for rows of at least L samples, in blocks of L (the last one
+    /// overlapping its neighbour: it writes the same values again, since a block's outputs
+    /// depend only on the inputs and on the outputs of other sets, which it keeps).
+    ///
+    /// `sel` repeats with the tile's period, which divides L (2 or 4 columns), so every block
+    /// at a multiple of L selects the lanes of `sel[..L]`, held in a register; the overlapping
+    /// last block reads its own.
+    ///
+    /// # Safety
+    /// The CPU must have AVX2 and `out` at least L samples; the other slices are checked to
+    /// hold at least `out.len()`.
+    #[target_feature(enable = "avx2")]
+    pub unsafe fn clamp_set<const K: usize>(
+        out: &mut [u16],
+        v: &[u16],
+        nb: &[&[u16]],
+        sel: &[u16],
+        white: u16,
+        black: u16,
+    ) {
+        let w = out.len();
+        assert!(w >= L && v.len() >= w && sel.len() >= w);
+        debug_assert!((0..w - L).all(|i| sel[i] == sel[i + L]));
+        let rows: [*const u16; K] = std::array::from_fn(|i| nb[i][..w].as_ptr());
+        let (white, black) = (
+            _mm256_set1_epi16(white as i16),
+            _mm256_set1_epi16(black as i16),
+        );
+        let load = |p: *const u16, x: usize| _mm256_loadu_si256(p.add(x) as *const __m256i);
+        // In bounds: x + L <= w for every slice.
+        let op = out.as_mut_ptr();
+        let block = |x: usize, sel: __m256i| {
+            let first = load(rows[0], x);
+            let (mut lo, mut hi) = (first, first);
+            for &row in &rows[1..] {
+                let r = load(row, x);
+                lo = _mm256_min_epu16(lo, r);
+                hi = _mm256_max_epu16(hi, r);
+            }
+            let c = _mm256_min_epu16(_mm256_max_epu16(load(v.as_ptr(), x), lo), hi);
+            let c = _mm256_subs_epu16(_mm256_min_epu16(c, white), black);
+            let o = op.add(x);
+            // `sel` lanes are 0xFFFF or 0: a byte blend selects whole samples.
+            let r = _mm256_blendv_epi8(load(o, 0), c, sel);
+            _mm256_storeu_si256(o as *mut __m256i, r);
+        };
+        let sel0 = load(sel.as_ptr(), 0);
+        let mut x = 0;
+        while x + L <= w {
+            block(x, sel0);
+            x += L;
+        }
+        if x < w {
+            block(w - L, load(sel.as_ptr(), w - L));
+        }
+    }
+}
+
 multiversion! {
     /// No filter: `out = min(v, white) - black` (saturating).
     fn black_row(out: &mut [u16], v: &[u16], white: u16, black: u16) {
@@ -200,15 +302,35 @@ pub fn impulse_rows(
         // run the vector kernel too.
         let span = r..w - r;
         let v = &m.row(y)[span.clone()];
+        // The rows within reach, once per row (empty outside the image: left out).
+        let near: [&[u16]; 2 * MAX_REACH + 1] = std::array::from_fn(|i| {
+            let sy = (y + i).wrapping_sub(MAX_REACH);
+            if sy < h {
+                m.row(sy)
+            } else {
+                &[]
+            }
+        });
+        let near_row = |dy: i8| near[(dy as isize + MAX_REACH as isize) as usize];
         for (offs, sel) in &table.sets[y % table.n] {
             let mut nb: [&[u16]; MAX_NEIGHBOURS] = [&[]; MAX_NEIGHBOURS];
             let mut k = 0;
-            for &(dx, dy) in offs {
-                let sy = y as isize + dy as isize;
-                if (0..h as isize).contains(&sy) && k < MAX_NEIGHBOURS {
+            for (&(dx, dy), slot) in offs.iter().zip(&mut nb) {
+                let row = near_row(dy);
+                if !row.is_empty() {
                     let x0 = (span.start as isize + dx as isize) as usize;
-                    nb[k] = &m.row(sy as usize)[x0..x0 + span.len()];
+                    *slot = &row[x0..x0 + span.len()];
                     k += 1;
+                }
+            }
+            // Compact the slots of rows left out (only in the top and bottom rows).
+            if k < offs.len() {
+                k = 0;
+                for i in 0..offs.len() {
+                    if !nb[i].is_empty() {
+                        nb[k] = nb[i];
+                        k += 1;
+                    }
                 }
             }
             // No neighbour in the image: the sample is kept, which clamping to itself does.
@@ -216,15 +338,41 @@ pub fn impulse_rows(
                 nb[0] = v;
                 k = 1;
             }
+            let (o, s) = (&mut orow[span.clone()], &sel[span.clone()]);
+            #[cfg(target_arch = "x86_64")]
+            if isa == Isa::Avx2 && o.len() >= L && isa.is_supported() {
+                macro_rules! by_count {
+                    ($($k:literal)*) => {
+                        match k {
+                            // SAFETY: AVX2 is present (checked above) and `o` holds a block;
+                            // the kernel checks the other lengths.
+                            $($k => unsafe { x86::clamp_set::<$k>(o, v, &nb[..k], s, white, black) },)*
+                            _ => unreachable!("a neighbour set of more than {MAX_NEIGHBOURS} rows"),
+                        }
+                    };
+                }
+                by_count!(1 2 3 4 5 6 7 8 9 10 11 12);
+                continue;
+            }
             // Pad to a multiple of 4 with repeats of the first row (min and max unchanged).
             let padded = k.div_ceil(4) * 4;
             let first = nb[0];
             nb[k..padded].fill(first);
-            let (o, s) = (&mut orow[span.clone()], &sel[span.clone()]);
             clamp_set(isa, o, v, &nb[..padded], s, white, black);
         }
-        for x in (0..r).chain(w - r..w) {
-            orow[x] = impulse_pixel(m, layout, filter, x, y);
+        // The border columns: `impulse_pixel` on the column-filtered neighbours (a row outside
+        // the image is empty, so `get` leaves it out), with one white cap per output as in
+        // `clamp_set_body`.
+        for (x, nbs) in &table.border[y % table.n] {
+            let (mut lo, mut hi, mut any) = (u16::MAX, 0u16, false);
+            for &(ri, sx) in nbs {
+                if let Some(&s) = near[ri as usize].get(sx) {
+                    (lo, hi, any) = (lo.min(s), hi.max(s), true);
+                }
+            }
+            let v = m.row(y)[*x];
+            let v = if any { v.clamp(lo, hi) } else { v };
+            orow[*x] = v.min(white).saturating_sub(black);
         }
     }
 }

@@ -14,9 +14,15 @@
 //! u16 lanes, with AVX2 intrinsics on x86_64 ([`narrow_sums`]); the vertical kernels are
 //! compiled per count of live window rows, so their loops carry no bounds checks. Both give
 //! the same bits as the u32 arithmetic of the reference.
+//!
+//! The ring rows hold the horizontal sums as f32: every sum of the fast kernels is a whole
+//! number below 2^24 (at most 65535 x 256), so each f32 product and sum of the vertical pass is
+//! exact, the same number as in u32, and goes into the f32 normalisation without a conversion.
+//! With AVX2 and FMA, the vertical passes (`x86_fma`) add each window row with one FMA (exact
+//! for the same reason); elsewhere the portable bodies multiply and add.
 
-use super::layout::{normalise_f32, normalise_i32, recip_of, Layout, Tent};
-use super::ratio::{ratio_i32, ratio_pixel};
+use super::layout::{normalise_f32, normalise_sum_i32, normalise_whole, recip_of, Layout, Tent};
+use super::ratio::{ratio_pixel, ratio_whole};
 use super::simd::multiversion;
 use crate::cfa::{CfaTile, Channel};
 use crate::isa::Isa;
@@ -98,9 +104,9 @@ fn nearest_sample(src: &Plane<u16>, tile: &CfaTile, c: Channel, x: usize, y: usi
 /// per source row of the current vertical window.
 pub struct InterpScratch {
     ring: usize,
-    hsum: Vec<u32>,
+    hsum: Vec<f32>,
     /// A second ring for the fused colour restore (sums of `P_high` at the colour's sites).
-    hsum_p: Vec<u32>,
+    hsum_p: Vec<f32>,
     /// Whether each ring row holds any site of the class.
     live: Vec<bool>,
 }
@@ -111,8 +117,8 @@ impl InterpScratch {
         let ring = 2 * max_reach + 1;
         InterpScratch {
             ring,
-            hsum: vec![0; ring * width],
-            hsum_p: vec![0; ring * width],
+            hsum: vec![0.0; ring * width],
+            hsum_p: vec![0.0; ring * width],
             live: vec![false; ring],
         }
     }
@@ -225,7 +231,7 @@ const L: usize = 16;
 /// can pass 65535 (see [`narrow_sums`]): then the u16 sum is the exact sum and the output the
 /// same bits as the u32 path.
 #[inline(always)]
-fn hsum_fixed<const R: usize, const NARROW: bool>(src: &[u16], mask: &[u16], out: &mut [u32]) {
+fn hsum_fixed<const R: usize, const NARROW: bool>(src: &[u16], mask: &[u16], out: &mut [f32]) {
     let w = src.len();
     // Slices of one known length, so the block loops below carry no bounds checks.
     let (mask, out) = (&mask[..w], &mut out[..w]);
@@ -235,7 +241,7 @@ fn hsum_fixed<const R: usize, const NARROW: bool>(src: &[u16], mask: &[u16], out
     // them in 128-bit registers, native on SSE4.1 and NEON; AVX2 runs `x86::hsum16_blocks`.
     while NARROW && x + 2 * L <= n {
         let (s, m) = (&src[x..x + 2 * L + 2 * R], &mask[x..x + 2 * L + 2 * R]);
-        let o: &mut [u32; 2 * L] = (&mut out[R + x..R + x + 2 * L]).try_into().unwrap();
+        let o: &mut [f32; 2 * L] = (&mut out[R + x..R + x + 2 * L]).try_into().unwrap();
         let mut acc = [0u16; 2 * L];
         for d in 0..=2 * R {
             let k = (R + 1 - d.abs_diff(R)) as u16;
@@ -246,13 +252,13 @@ fn hsum_fixed<const R: usize, const NARROW: bool>(src: &[u16], mask: &[u16], out
             }
         }
         for i in 0..2 * L {
-            o[i] = acc[i] as u32;
+            o[i] = acc[i] as f32;
         }
         x += 2 * L;
     }
     while x + L <= n {
         let (s, m) = (&src[x..x + L + 2 * R], &mask[x..x + L + 2 * R]);
-        let o: &mut [u32; L] = (&mut out[R + x..R + x + L]).try_into().unwrap();
+        let o: &mut [f32; L] = (&mut out[R + x..R + x + L]).try_into().unwrap();
         let mut acc = [0u32; L];
         for d in 0..=2 * R {
             let k = (R + 1 - d.abs_diff(R)) as u32;
@@ -262,24 +268,55 @@ fn hsum_fixed<const R: usize, const NARROW: bool>(src: &[u16], mask: &[u16], out
                 acc[i] += k * (sv[i] & mv[i]) as u32;
             }
         }
-        *o = acc;
+        for i in 0..L {
+            // Below 2^24 (at most 65535 x 16), so signed and exact in f32.
+            o[i] = (acc[i] as i32) as f32;
+        }
         x += L;
     }
     hsum_tail::<R>(src, mask, out, x);
 }
 
 /// The outputs `R + x..w - R` (the interior past the blocks), then the clamped border columns.
+///
+/// The border loops run over compile-time ranges on slices of a compile-time length, so every
+/// clamped index is a constant (a loop with the clamp computed per tap cost 2.3 instructions
+/// per pixel of the frame: 13 per tap, 8 to 20 taps per row and source).
 #[inline(always)]
-fn hsum_tail<const R: usize>(src: &[u16], mask: &[u16], out: &mut [u32], x: usize) {
+// The output index also places the taps (sample `xo + d - R`), so it stays a range loop.
+#[allow(clippy::needless_range_loop)]
+fn hsum_tail<const R: usize>(src: &[u16], mask: &[u16], out: &mut [f32], x: usize) {
     let w = src.len();
-    for xo in (R + x..w - R).chain(0..R).chain(w - R..w) {
+    let k = |d: usize| (R + 1 - d.abs_diff(R)) as u32;
+    for xo in R + x..w - R {
         let mut a = 0u32;
         for d in 0..=2 * R {
-            let k = (R + 1 - d.abs_diff(R)) as u32;
-            let sx = (xo + d).saturating_sub(R).min(w - 1);
-            a += k * (src[sx] & mask[sx]) as u32;
+            let sx = xo + d - R;
+            a += k(d) * (src[sx] & mask[sx]) as u32;
         }
-        out[xo] = a;
+        // Below 2^24 (at most 65535 x 16), so exact in f32.
+        out[xo] = a as f32;
+    }
+    // The 2R samples at each end (w > 2R: the fast kernels run only then).
+    let (ls, lm) = (&src[..2 * R], &mask[..2 * R]);
+    let (rs, rm) = (&src[w - 2 * R..], &mask[w - 2 * R..w]);
+    for xo in 0..R {
+        let mut a = 0u32;
+        for d in 0..=2 * R {
+            // Sample xo + d - R, clamped at column 0.
+            let i = (xo + d).saturating_sub(R);
+            a += k(d) * (ls[i] & lm[i]) as u32;
+        }
+        out[xo] = a as f32;
+    }
+    for j in 0..R {
+        let mut a = 0u32;
+        for d in 0..=2 * R {
+            // Sample w - R + j + d - R, clamped at column w - 1, counted from w - 2R.
+            let i = (j + d).min(2 * R - 1);
+            a += k(d) * (rs[i] & rm[i]) as u32;
+        }
+        out[w - R + j] = a as f32;
     }
 }
 
@@ -300,8 +337,8 @@ const MAX_WINDOW: usize = 2 * MAX_FAST_REACH + 1;
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 fn vfinish_body<const KEEP: bool, const N: usize>(
-    rows: &[&[u32]],
-    weights: &[u32],
+    rows: &[&[f32]],
+    weights: &[f32],
     recip: &[f32],
     mask: &[u16],
     keep_all: u16,
@@ -309,15 +346,16 @@ fn vfinish_body<const KEEP: bool, const N: usize>(
     out: &mut [u16],
 ) {
     let w = out.len();
-    let rows: [&[u32]; N] = std::array::from_fn(|i| &rows[i][..w]);
-    let k: [u32; N] = std::array::from_fn(|i| weights[i]);
+    let rows: [&[f32]; N] = std::array::from_fn(|i| &rows[i][..w]);
+    let k: [f32; N] = std::array::from_fn(|i| weights[i]);
     let (recip, mask, own) = (&recip[..w], &mask[..w], &own[..w]);
     // A plain per-pixel loop: with `N` fixed it is a pure map over contiguous lanes, which the
     // loop vectoriser handles (in 16-lane blocks it vectorised across blocks with gathers).
     #[allow(clippy::needless_range_loop)]
     for x in 0..w {
-        let a: u32 = rows.iter().zip(&k).map(|(row, &k)| k * row[x]).sum();
-        let q = normalise_f32(a, recip[x]);
+        // Whole numbers below 2^24: every f32 product and sum is exact, as in u32.
+        let a: f32 = rows.iter().zip(&k).map(|(row, &k)| k * row[x]).sum();
+        let q = normalise_sum_i32(a, recip[x]) as u16;
         out[x] = if KEEP {
             let m = mask[x] & keep_all;
             (q & !m) | (own[x] & m)
@@ -332,9 +370,9 @@ fn vfinish_body<const KEEP: bool, const N: usize>(
 const _: () = assert!(MAX_WINDOW == 7);
 
 multiversion! {
-    fn vfinish(
-        rows: &[&[u32]],
-        weights: &[u32],
+    fn vfinish_portable(
+        rows: &[&[f32]],
+        weights: &[f32],
         recip: &[f32],
         mask: &[u16],
         keep_all: u16,
@@ -358,23 +396,68 @@ multiversion! {
     }
 }
 
+/// The vertical pass of [`normconv_rows`]: with AVX2 and FMA the intrinsics kernel
+/// ([`x86_fma::vfinish_blocks`]), elsewhere (and for rows narrower than a block) the portable
+/// body.
+#[allow(clippy::too_many_arguments)]
+fn vfinish(
+    isa: Isa,
+    rows: &[&[f32]],
+    weights: &[f32],
+    recip: &[f32],
+    mask: &[u16],
+    keep_all: u16,
+    own: &[u16],
+    out: &mut [u16],
+) {
+    #[cfg(target_arch = "x86_64")]
+    if isa == Isa::Avx2
+        && out.len() >= L
+        && isa.is_supported()
+        && std::arch::is_x86_feature_detected!("fma")
+    {
+        let n = rows.len().min(weights.len());
+        macro_rules! by_count {
+            ($keep:literal, $($n:literal)*) => {
+                match n {
+                    // SAFETY: AVX2 and FMA are present (checked above); the kernel checks its
+                    // own bounds.
+                    $($n => unsafe {
+                        x86_fma::vfinish_blocks::<$keep, $n>(
+                            rows, weights, recip, mask, own, out,
+                        )
+                    },)*
+                    _ => unreachable!("a window of more than {MAX_WINDOW} rows"),
+                }
+            };
+        }
+        if keep_all != 0 {
+            by_count!(true, 0 1 2 3 4 5 6 7)
+        } else {
+            by_count!(false, 0 1 2 3 4 5 6 7)
+        }
+        return;
+    }
+    vfinish_portable(isa, rows, weights, recip, mask, keep_all, own, out)
+}
+
 multiversion! {
-    fn hsum_r1(src: &[u16], mask: &[u16], out: &mut [u32]) { hsum_fixed::<1, false>(src, mask, out) }
+    fn hsum_r1(src: &[u16], mask: &[u16], out: &mut [f32]) { hsum_fixed::<1, false>(src, mask, out) }
 }
 multiversion! {
-    fn hsum_r2(src: &[u16], mask: &[u16], out: &mut [u32]) { hsum_fixed::<2, false>(src, mask, out) }
+    fn hsum_r2(src: &[u16], mask: &[u16], out: &mut [f32]) { hsum_fixed::<2, false>(src, mask, out) }
 }
 multiversion! {
-    fn hsum_r3(src: &[u16], mask: &[u16], out: &mut [u32]) { hsum_fixed::<3, false>(src, mask, out) }
+    fn hsum_r3(src: &[u16], mask: &[u16], out: &mut [f32]) { hsum_fixed::<3, false>(src, mask, out) }
 }
 multiversion! {
-    fn hsum16_r1(src: &[u16], mask: &[u16], out: &mut [u32]) { hsum_fixed::<1, true>(src, mask, out) }
+    fn hsum16_r1(src: &[u16], mask: &[u16], out: &mut [f32]) { hsum_fixed::<1, true>(src, mask, out) }
 }
 multiversion! {
-    fn hsum16_r2(src: &[u16], mask: &[u16], out: &mut [u32]) { hsum_fixed::<2, true>(src, mask, out) }
+    fn hsum16_r2(src: &[u16], mask: &[u16], out: &mut [f32]) { hsum_fixed::<2, true>(src, mask, out) }
 }
 multiversion! {
-    fn hsum16_r3(src: &[u16], mask: &[u16], out: &mut [u32]) { hsum_fixed::<3, true>(src, mask, out) }
+    fn hsum16_r3(src: &[u16], mask: &[u16], out: &mut [f32]) { hsum_fixed::<3, true>(src, mask, out) }
 }
 
 /// The u16 horizontal sums with AVX2 intrinsics: LLVM vectorises the portable body (above) in
@@ -382,12 +465,19 @@ multiversion! {
 /// one widening per block take about half the instructions.
 #[cfg(target_arch = "x86_64")]
 mod x86 {
-    use super::L;
+    use super::{L, MAX_WINDOW};
     use std::arch::x86_64::*;
 
     /// The interior of `hsum_fixed::<R, true>` in blocks of L outputs `out[R + x..R + x + L]`
     /// (the last one overlapping its neighbour); returns the first `x` not done, `n` unless the
     /// row is narrower than a block (the portable tail then finishes the row).
+    ///
+    /// `mask` repeats with a period that divides L (a class mask of a 2x2 or 4x4 tile), so at
+    /// every block start that is a multiple of L the tap `d` sees the same mask lanes
+    /// `mask[d..d + L]`: each tap's weight times its mask is one register made before the loop,
+    /// and a tap costs one multiply (or, at weight 1, one AND) on the loaded samples and one add
+    /// instead of a load, an AND, a multiply and an add. The last, overlapping block starts
+    /// anywhere and reads its masks from memory.
     ///
     /// # Safety
     /// The CPU must have AVX2. The slices may have any lengths: the loop bound keeps every load
@@ -396,46 +486,68 @@ mod x86 {
     pub unsafe fn hsum16_blocks<const R: usize>(
         src: &[u16],
         mask: &[u16],
-        out: &mut [u32],
+        out: &mut [f32],
     ) -> usize {
         let w = src.len().min(mask.len()).min(out.len());
         let n = w.saturating_sub(2 * R);
-        let mut x = 0;
-        while x + L <= n {
-            // In bounds: x + d + L <= n + 2R = w for every tap d, and R + x + L <= w.
+        if n < L {
+            return 0;
+        }
+        debug_assert!((0..w - L).all(|i| mask[i] == mask[i + L]));
+        // One block of outputs `R + x..R + x + L` from its taps' weighted masks `kd`.
+        #[inline(always)]
+        unsafe fn block<const R: usize>(src: *const u16, kd: &[__m256i], o: *mut f32) {
             let mut acc = _mm256_setzero_si256();
-            for d in 0..=2 * R {
-                let k = (R + 1 - d.abs_diff(R)) as i16;
-                let s = _mm256_loadu_si256(src.as_ptr().add(x + d) as *const __m256i);
-                let m = _mm256_loadu_si256(mask.as_ptr().add(x + d) as *const __m256i);
-                let v = _mm256_and_si256(s, m);
-                // A constant weight of 1 to 4: LLVM turns the multiply into shifts and adds.
-                let v = if k == 1 {
-                    v
+            for (d, &kd) in kd.iter().enumerate().take(2 * R + 1) {
+                let s = _mm256_loadu_si256(src.add(d) as *const __m256i);
+                // Weight 1: the AND alone; otherwise the multiply by weight-or-zero masks too.
+                let v = if R + 1 - d.abs_diff(R) == 1 {
+                    _mm256_and_si256(s, kd)
                 } else {
-                    _mm256_mullo_epi16(v, _mm256_set1_epi16(k))
+                    _mm256_mullo_epi16(s, kd)
                 };
                 acc = _mm256_add_epi16(acc, v);
             }
             let lo = _mm256_cvtepu16_epi32(_mm256_castsi256_si128(acc));
             let hi = _mm256_cvtepu16_epi32(_mm256_extracti128_si256::<1>(acc));
-            let o = out.as_mut_ptr().add(R + x);
-            _mm256_storeu_si256(o as *mut __m256i, lo);
-            _mm256_storeu_si256(o.add(L / 2) as *mut __m256i, hi);
-            x += L;
-            // The last partial block as one whole block ending at n (rewriting a few outputs
-            // with the same values) instead of a scalar tail.
-            if x < n && x + L > n {
-                x = n - L;
-            }
+            _mm256_storeu_ps(o, _mm256_cvtepi32_ps(lo));
+            _mm256_storeu_ps(o.add(L / 2), _mm256_cvtepi32_ps(hi));
         }
-        x
+        // The tap registers at mask offset `x`: the mask itself at weight 1, else `k & mask`
+        // (mask lanes are 0xFFFF or 0).
+        let taps = |x: usize| -> [__m256i; MAX_WINDOW] {
+            let mut kd = [_mm256_setzero_si256(); MAX_WINDOW];
+            for (d, kd) in kd.iter_mut().enumerate().take(2 * R + 1) {
+                let k = (R + 1 - d.abs_diff(R)) as i16;
+                let m = _mm256_loadu_si256(mask.as_ptr().add(x + d) as *const __m256i);
+                *kd = if k == 1 {
+                    m
+                } else {
+                    _mm256_and_si256(m, _mm256_set1_epi16(k))
+                };
+            }
+            kd
+        };
+        let kd = taps(0);
+        let mut x = 0;
+        // In bounds: x + d + L <= n + 2R = w for every tap d, and R + x + L <= w.
+        while x + L <= n {
+            block::<R>(src.as_ptr().add(x), &kd, out.as_mut_ptr().add(R + x));
+            x += L;
+        }
+        // The last partial block as one whole block ending at n (rewriting a few outputs with
+        // the same values) instead of a scalar tail.
+        if x < n {
+            let x = n - L;
+            block::<R>(src.as_ptr().add(x), &taps(x), out.as_mut_ptr().add(R + x));
+        }
+        n
     }
 }
 
 /// The horizontal tent pass for reach `r` (1..=3), in u16 lanes when `narrow` (only where
 /// [`narrow_sums`] holds for the samples of `src`).
-fn hsum(isa: Isa, r: usize, narrow: bool, src: &[u16], mask: &[u16], out: &mut [u32]) {
+fn hsum(isa: Isa, r: usize, narrow: bool, src: &[u16], mask: &[u16], out: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     if narrow && isa == Isa::Avx2 && isa.is_supported() {
         // SAFETY: AVX2 is present (checked above); the kernel checks its own bounds.
@@ -466,8 +578,8 @@ fn hsum(isa: Isa, r: usize, narrow: bool, src: &[u16], mask: &[u16], out: &mut [
 /// The vertical window of one output row: the live rows of the ring of each source (rows
 /// without sites of the class are all zero and left out) and their tent weights.
 struct Window<'a> {
-    rows: [[&'a [u32]; MAX_WINDOW]; 2],
-    weights: [u32; MAX_WINDOW],
+    rows: [[&'a [f32]; MAX_WINDOW]; 2],
+    weights: [f32; MAX_WINDOW],
     live: usize,
 }
 
@@ -536,7 +648,7 @@ fn drive_rows(
         }
         let mut win = Window {
             rows: [[&[]; MAX_WINDOW]; 2],
-            weights: [0; MAX_WINDOW],
+            weights: [0.0; MAX_WINDOW],
             live: 0,
         };
         for i in 0..=2 * r {
@@ -544,7 +656,7 @@ fn drive_rows(
             if scratch.live[slot] {
                 win.rows[0][win.live] = &scratch.hsum[slot * w..(slot + 1) * w];
                 win.rows[1][win.live] = &scratch.hsum_p[slot * w..(slot + 1) * w];
-                win.weights[win.live] = tent.weight(i as isize - r as isize);
+                win.weights[win.live] = tent.weight(i as isize - r as isize) as f32;
                 win.live += 1;
             }
         }
@@ -597,14 +709,15 @@ pub fn normconv_rows(
 /// The fused colour restore: `sum k * a` and `sum k * b` over the `N` live rows of two windows
 /// with the same weights, each normalised (`C_low`, `P_c,low`), then the ratio with `p`
 /// (P_high). `N` is a compile-time count so the row pointers and weights stay in registers and
-/// the block loop carries no bounds checks; the quotients stay in 32-bit lanes into the ratio
-/// ([`normalise_i32`], [`ratio_i32`]: the same values as the u16 reference functions).
+/// the block loop carries no bounds checks. The sums are whole numbers below 2^24, so exact in
+/// f32 as in u32; the quotients stay whole numbers in f32 lanes into the ratio
+/// ([`normalise_whole`], [`ratio_whole`]: the same values as the u16 reference functions).
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 fn restore_body<const N: usize>(
-    rows_a: &[&[u32]],
-    rows_b: &[&[u32]],
-    weights: &[u32],
+    rows_a: &[&[f32]],
+    rows_b: &[&[f32]],
+    weights: &[f32],
     recip: &[f32],
     p: &[u16],
     floor: u16,
@@ -612,20 +725,20 @@ fn restore_body<const N: usize>(
     out: &mut [u16],
 ) {
     let w = out.len();
-    let ra: [&[u32]; N] = std::array::from_fn(|i| &rows_a[i][..w]);
-    let rb: [&[u32]; N] = std::array::from_fn(|i| &rows_b[i][..w]);
-    let k: [u32; N] = std::array::from_fn(|i| weights[i]);
+    let ra: [&[f32]; N] = std::array::from_fn(|i| &rows_a[i][..w]);
+    let rb: [&[f32]; N] = std::array::from_fn(|i| &rows_b[i][..w]);
+    let k: [f32; N] = std::array::from_fn(|i| weights[i]);
     let (recip, p) = (&recip[..w], &p[..w]);
-    let lane = |a: u32, b: u32, rc: f32, p: u16| {
-        let (cl, pcl) = (normalise_i32(a, rc), normalise_i32(b, rc));
-        ratio_i32(p, pcl, cl, floor, max) as u16
+    let lane = |a: f32, b: f32, rc: f32, p: u16| {
+        let (cl, pcl) = (normalise_whole(a, rc), normalise_whole(b, rc));
+        ratio_whole(p, pcl, cl, floor, max) as u16
     };
     let mut x = 0;
     while x + L <= w {
-        let (mut a, mut b) = ([0u32; L], [0u32; L]);
+        let (mut a, mut b) = ([0f32; L], [0f32; L]);
         for ((rowa, rowb), &k) in ra.iter().zip(&rb).zip(&k) {
-            let va: &[u32; L] = rowa[x..x + L].try_into().unwrap();
-            let vb: &[u32; L] = rowb[x..x + L].try_into().unwrap();
+            let va: &[f32; L] = rowa[x..x + L].try_into().unwrap();
+            let vb: &[f32; L] = rowb[x..x + L].try_into().unwrap();
             for i in 0..L {
                 a[i] += k * va[i];
                 b[i] += k * vb[i];
@@ -646,7 +759,7 @@ fn restore_body<const N: usize>(
         }
     }
     for x in x..w {
-        let (mut a, mut b) = (0u32, 0u32);
+        let (mut a, mut b) = (0f32, 0f32);
         for ((rowa, rowb), &k) in ra.iter().zip(&rb).zip(&k) {
             a += k * rowa[x];
             b += k * rowb[x];
@@ -657,10 +770,10 @@ fn restore_body<const N: usize>(
 
 multiversion! {
     /// One row of the fused restore; the windows hold at most [`MAX_WINDOW`] live rows.
-    fn restore_row(
-        rows_a: &[&[u32]],
-        rows_b: &[&[u32]],
-        weights: &[u32],
+    fn restore_row_portable(
+        rows_a: &[&[f32]],
+        rows_b: &[&[f32]],
+        weights: &[f32],
         recip: &[f32],
         p: &[u16],
         floor: u16,
@@ -677,6 +790,195 @@ multiversion! {
             };
         }
         by_count!(0 1 2 3 4 5 6 7)
+    }
+}
+
+/// One row of the fused restore: with AVX2 and FMA the intrinsics kernel
+/// ([`x86_fma::restore_blocks`]), elsewhere (and for rows narrower than a block) the
+/// portable body.
+#[allow(clippy::too_many_arguments)]
+fn restore_row(
+    isa: Isa,
+    rows_a: &[&[f32]],
+    rows_b: &[&[f32]],
+    weights: &[f32],
+    recip: &[f32],
+    p: &[u16],
+    floor: u16,
+    max: u16,
+    out: &mut [u16],
+) {
+    #[cfg(target_arch = "x86_64")]
+    if isa == Isa::Avx2
+        && out.len() >= L
+        && isa.is_supported()
+        && std::arch::is_x86_feature_detected!("fma")
+    {
+        let n = rows_a.len().min(rows_b.len()).min(weights.len());
+        macro_rules! by_count {
+            ($($n:literal)*) => {
+                match n {
+                    // SAFETY: AVX2 and FMA are present (checked above); the kernel checks its
+                    // own bounds.
+                    $($n => unsafe {
+                        x86_fma::restore_blocks::<$n>(
+                            rows_a, rows_b, weights, recip, p, floor, max, out,
+                        )
+                    },)*
+                    _ => unreachable!("a window of more than {MAX_WINDOW} rows"),
+                }
+            };
+        }
+        by_count!(0 1 2 3 4 5 6 7);
+        return;
+    }
+    restore_row_portable(isa, rows_a, rows_b, weights, recip, p, floor, max, out)
+}
+
+/// The fused restore with AVX2 and FMA intrinsics. The portable body compiles to a multiply
+/// and an add per row and sum, one pack per 8 lanes and no FMA (the `avx2` copy of
+/// [`multiversion!`] has no FMA feature); here each row is one FMA on its loaded sums (exact:
+/// whole numbers below 2^24, the same value as the separate multiply and add) and 16 lanes
+/// pack to u16 in one instruction. The normalisation's multiply and add stay two roundings, as
+/// in the reference.
+#[cfg(target_arch = "x86_64")]
+mod x86_fma {
+    use super::L;
+    use std::arch::x86_64::*;
+
+    /// The window sum of 8 lanes at `x`: the first row times its weight, then one FMA per
+    /// row (exact: whole numbers below 2^24).
+    #[inline(always)]
+    unsafe fn window_sum<const N: usize>(rows: &[&[f32]; N], k: &[__m256; N], x: usize) -> __m256 {
+        let mut acc = _mm256_setzero_ps();
+        for (i, (row, &k)) in rows.iter().zip(k).enumerate() {
+            let v = _mm256_loadu_ps(row.as_ptr().add(x));
+            acc = if i == 0 {
+                _mm256_mul_ps(v, k)
+            } else {
+                _mm256_fmadd_ps(v, k, acc)
+            };
+        }
+        acc
+    }
+
+    /// 16 lanes of i32 in `0..=65535` (two registers) packed to u16, in order.
+    #[inline(always)]
+    unsafe fn pack_u16(lo: __m256i, hi: __m256i) -> __m256i {
+        // The unsigned-saturating pack is exact on these values; it interleaves 128-bit
+        // lanes, which the permute puts back in order.
+        _mm256_permute4x64_epi64::<0b11_01_10_00>(_mm256_packus_epi32(lo, hi))
+    }
+
+    /// [`super::vfinish_body`] for rows of at least L pixels, in blocks of L, the last one
+    /// overlapping its neighbour. The normalisation leaves out the cap at 65535, which never
+    /// changes a result (see [`normalise_whole`](super::normalise_whole)).
+    ///
+    /// # Safety
+    /// The CPU must have AVX2 and FMA, and `out` at least L pixels; the other slices are
+    /// checked to hold at least `out.len()`.
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn vfinish_blocks<const KEEP: bool, const N: usize>(
+        rows: &[&[f32]],
+        weights: &[f32],
+        recip: &[f32],
+        mask: &[u16],
+        own: &[u16],
+        out: &mut [u16],
+    ) {
+        let w = out.len();
+        assert!(w >= L && recip.len() >= w && mask.len() >= w && own.len() >= w);
+        let rows: [&[f32]; N] = std::array::from_fn(|i| &rows[i][..w]);
+        let k: [__m256; N] = std::array::from_fn(|i| _mm256_set1_ps(weights[i]));
+        let half = _mm256_set1_ps(0.5);
+        // `normalise_sum_i32` on 8 lanes at x.
+        let lanes = |x: usize| {
+            let rc = _mm256_loadu_ps(recip.as_ptr().add(x));
+            let q = _mm256_add_ps(_mm256_mul_ps(window_sum(&rows, &k, x), rc), half);
+            _mm256_cvttps_epi32(q)
+        };
+        let op = out.as_mut_ptr();
+        let block = |x: usize| {
+            let q = pack_u16(lanes(x), lanes(x + L / 2));
+            let q = if KEEP {
+                // The class's own samples where `mask` is set (0xFFFF or 0: a byte blend).
+                let load = |s: &[u16]| _mm256_loadu_si256(s.as_ptr().add(x) as *const __m256i);
+                _mm256_blendv_epi8(q, load(own), load(mask))
+            } else {
+                q
+            };
+            _mm256_storeu_si256(op.add(x) as *mut __m256i, q);
+        };
+        let mut x = 0;
+        while x + L <= w {
+            block(x);
+            x += L;
+        }
+        if x < w {
+            block(w - L);
+        }
+    }
+
+    /// [`super::restore_body`] for rows of at least L pixels, in blocks of L (the last one
+    /// overlapping its neighbour, rewriting a few outputs with the same values).
+    ///
+    /// # Safety
+    /// The CPU must have AVX2 and FMA, and `out` at least L pixels. The other slices may have
+    /// any lengths of at least `out.len()` (checked): every load and store stays below it.
+    #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
+    pub unsafe fn restore_blocks<const N: usize>(
+        rows_a: &[&[f32]],
+        rows_b: &[&[f32]],
+        weights: &[f32],
+        recip: &[f32],
+        p: &[u16],
+        floor: u16,
+        max: u16,
+        out: &mut [u16],
+    ) {
+        let w = out.len();
+        assert!(w >= L && recip.len() >= w && p.len() >= w);
+        let ra: [&[f32]; N] = std::array::from_fn(|i| &rows_a[i][..w]);
+        let rb: [&[f32]; N] = std::array::from_fn(|i| &rows_b[i][..w]);
+        let k: [__m256; N] = std::array::from_fn(|i| _mm256_set1_ps(weights[i]));
+        let half = _mm256_set1_ps(0.5);
+        let one = _mm256_set1_ps(1.0);
+        let maxf = _mm256_set1_ps(max as f32);
+        let floorf = _mm256_set1_ps(floor.max(1) as f32);
+        // `normalise_whole`: multiply, add (two roundings, never fused), truncate.
+        let whole = |num: __m256, rc: __m256| {
+            let q = _mm256_add_ps(_mm256_mul_ps(num, rc), half);
+            _mm256_round_ps::<{ _MM_FROUND_TO_ZERO | _MM_FROUND_NO_EXC }>(q)
+        };
+        // `ratio_whole` on 8 lanes at x, as i32.
+        let lanes = |x: usize| {
+            let rc = _mm256_loadu_ps(recip.as_ptr().add(x));
+            let cl = whole(window_sum(&ra, &k, x), rc);
+            let pcl = whole(window_sum(&rb, &k, x), rc);
+            let ph = _mm_loadu_si128(p.as_ptr().add(x) as *const __m128i);
+            let ph = _mm256_cvtepi32_ps(_mm256_cvtepu16_epi32(ph));
+            // `max_ps(a, b)` is `a > b ? a : b` and `min_ps(a, b)` is `a < b ? a : b`: the
+            // reference's plain compares.
+            let d = _mm256_max_ps(pcl, one);
+            let v = _mm256_add_ps(_mm256_div_ps(_mm256_mul_ps(ph, cl), d), half);
+            let v = _mm256_min_ps(v, maxf);
+            let dark = _mm256_cmp_ps::<_CMP_LT_OQ>(pcl, floorf);
+            _mm256_cvttps_epi32(_mm256_blendv_ps(v, cl, dark))
+        };
+        let op = out.as_mut_ptr();
+        let block = |x: usize| {
+            let q = pack_u16(lanes(x), lanes(x + L / 2));
+            _mm256_storeu_si256(op.add(x) as *mut __m256i, q);
+        };
+        let mut x = 0;
+        while x + L <= w {
+            block(x);
+            x += L;
+        }
+        if x < w {
+            block(w - L);
+        }
     }
 }
 

@@ -35,12 +35,34 @@ pub fn normalise_f32(num: u32, recip: f32) -> u16 {
 #[inline(always)]
 pub fn normalise_i32(num: u32, recip: f32) -> i32 {
     // `num < 2^24`, so the signed conversion is exact and a single instruction per lane.
-    let q = (num as i32) as f32 * recip + 0.5;
+    normalise_sum_i32((num as i32) as f32, recip)
+}
+
+/// [`normalise_i32`] of a sum the row kernels keep in f32 (a whole number below 2^24, so
+/// exact, and the same f32 the reference converts its u32 sum to).
+#[inline(always)]
+pub fn normalise_sum_i32(num: f32, recip: f32) -> i32 {
+    let q = num * recip + 0.5;
     // A plain compare (not `f32::min`, whose NaN rule costs extra instructions; q is never NaN).
     let q = if q < 65535.0 { q } else { 65535.0 };
     // SAFETY: q is in [0.5, 65535] (num >= 0, recip > 0, capped), so the truncation to i32 is
     // defined; the unchecked form vectorises without saturation fix-ups.
     unsafe { q.to_int_unchecked::<i32>() }
+}
+
+/// [`normalise_sum_i32`] as the whole number it is, in an f32 (exact: at most 65535), for
+/// kernels that go on computing in f32 (the ratio restore): one truncation in place of a
+/// conversion to i32 and back, and no cap.
+///
+/// The cap at 65535 never changes the result: the samples summed into `num` are at most 65535,
+/// so `num <= 65535 den`; the reciprocal is at most `(1 + 2^-24) / den`, so the rounded product
+/// is at most `65535 + 0.008` and the rounded sum with 0.5 below 65535.51. Truncation gives at
+/// most 65535 with or without the cap (tested over the top of the range for every
+/// normalisation sum of the fast kernels in `whole_quotients_equal_the_i32_ones`).
+#[inline(always)]
+pub fn normalise_whole(num: f32, recip: f32) -> f32 {
+    // q >= 0.5, so truncation is the floor: the same whole number `to_int_unchecked` gives.
+    (num * recip + 0.5).trunc()
 }
 
 /// The tent kernel of one channel class: weight `radius - |d|` for `|d| < radius`, separable.
@@ -233,6 +255,19 @@ mod tests {
             let r = recip_of(den);
             for v in [0u32, 1, 7, 4095, 65535] {
                 assert_eq!(normalise_f32(v * den, r), v as u16, "den {den} v {v}");
+            }
+        }
+    }
+
+    #[test]
+    fn whole_quotients_equal_the_i32_ones() {
+        // Every normalisation sum of the fast kernels (tents up to radius 4: at most 16 x 16),
+        // at the bottom of the range and over the top, where the i32 form's cap could act.
+        for den in 1..=256u32 {
+            let r = recip_of(den);
+            for num in (0..4 * den).chain(65530 * den..=65535 * den) {
+                let want = normalise_i32(num, r) as f32;
+                assert_eq!(normalise_whole(num as f32, r), want, "den {den} num {num}");
             }
         }
     }

@@ -10,9 +10,9 @@
 //! and one of three denoisers ([`Denoise`]): the default impulse filter on the raw mosaic
 //! (keeps 1-3 px detail), the paper's exact 7x7 median of each interpolated plane, or none.
 //!
-//! All arithmetic is integer (u16 samples, integer sums) except the normalisation by an f32
-//! reciprocal and the ratio, which are IEEE f32 with one rounding rule, so the output is
-//! bit-identical on x86_64 and aarch64. [`Demosaicer::new`] makes every buffer;
+//! All arithmetic is integer (u16 samples, integer sums, some kept as exact whole numbers in
+//! f32 lanes) except the normalisation by an f32 reciprocal and the ratio, which are IEEE f32
+//! with one rounding rule, so the output is bit-identical on x86_64 and aarch64. [`Demosaicer::new`] makes every buffer;
 //! [`Demosaicer::process`] writes into the caller's planes and allocates nothing (with
 //! `threads == 1`; see [`DemosaicConfig::threads`]).
 //!

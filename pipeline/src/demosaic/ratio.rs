@@ -32,6 +32,26 @@ pub fn ratio_i32(p_high: u16, p_c_low: i32, c_low: i32, floor: u16, max: u16) ->
     }
 }
 
+/// [`ratio_i32`] on `P_c,low` and `C_low` given as whole numbers in f32 (from
+/// [`normalise_whole`](super::layout::normalise_whole)): the same value. Every step is the
+/// same IEEE operation on the same values (a whole number below 2^24 is exact in f32, and
+/// `max(p_c_low, 1)` is the same whole number either way); the choice between `C_low` and the
+/// restored value moves before the truncation, which leaves the whole `C_low` unchanged.
+#[inline(always)]
+pub fn ratio_whole(p_high: u16, p_c_low: f32, c_low: f32, floor: u16, max: u16) -> i32 {
+    // Plain compares for max and min, as in `ratio_i32` (no NaN can occur).
+    let d = if p_c_low > 1.0 { p_c_low } else { 1.0 };
+    let v = (p_high as f32 * c_low) / d + 0.5;
+    let v = if v < max as f32 { v } else { max as f32 };
+    let v = if p_c_low < floor.max(1) as f32 {
+        c_low
+    } else {
+        v
+    };
+    // SAFETY: v is in [0, 65535] (see `ratio_i32`; `c_low` is a whole number in that range).
+    unsafe { v.to_int_unchecked::<i32>() }
+}
+
 multiversion! {
     /// `c[x] = ratio_pixel(p[x], pcl[x], c[x])` over a row, in place.
     pub fn ratio_row(p: &[u16], pcl: &[u16], c: &mut [u16], floor: u16, max: u16) {
@@ -44,6 +64,29 @@ multiversion! {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn whole_ratio_equals_the_i32_one() {
+        let mut seed = 7u64;
+        let mut next = |n: u32| {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((seed >> 33) % n as u64) as i32
+        };
+        for i in 0..200_000 {
+            // Small quotients (the floor and the divide-by-one guard) as well as the whole range.
+            let top = if i % 2 == 0 { 8 } else { 65536 };
+            let (p, pcl, cl) = (next(65536) as u16, next(top), next(65536));
+            for (floor, max) in [(2, 4095), (0, 65535), (5, 16383)] {
+                assert_eq!(
+                    ratio_whole(p, pcl as f32, cl as f32, floor, max),
+                    ratio_i32(p, pcl, cl, floor, max),
+                    "p {p} pcl {pcl} cl {cl} floor {floor} max {max}"
+                );
+            }
+        }
+    }
 
     #[test]
     fn flat_ratio_is_identity_and_edges_scale() {

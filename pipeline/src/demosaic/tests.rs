@@ -125,7 +125,9 @@ fn every_isa_equals_the_per_pixel_reference_on_random_mosaics() {
 #[test]
 fn wide_samples_equal_the_per_pixel_reference_on_both_sum_widths() {
     let (w, h) = (132, 36);
-    for (bits, black, white) in [(14u8, 200u16, 16383u16), (16, 1000, 65535)] {
+    // The last case has samples of 65535 above black, the one range where the normalisation's
+    // cap at 65535 can bite (the kernels keep it only for `max == 65535`).
+    for (bits, black, white) in [(14u8, 200u16, 16383u16), (16, 1000, 65535), (16, 0, 65535)] {
         for name in ["SCF1WGWR", "RGBP"] {
             let tile = CfaTile::parse(name).unwrap();
             let mut rng = Rng::new(bits as u64);
@@ -156,6 +158,43 @@ fn wide_samples_equal_the_per_pixel_reference_on_both_sum_widths() {
                             );
                         }
                     }
+                }
+            }
+        }
+    }
+}
+
+/// Saturated 16-bit mosaics (black 0, white 65535): the only samples whose normalised sums reach
+/// the cap at 65535, which the fast kernels keep for `max == 65535` alone. Every ISA must give
+/// the reference's bits.
+#[test]
+fn saturated_16_bit_mosaics_equal_the_per_pixel_reference() {
+    let (w, h) = (68, 20);
+    let mut rng = Rng::new(16);
+    let patterns: Vec<Vec<u16>> = vec![
+        vec![65535; w * h],
+        (0..w * h).map(|_| 65535 - rng.below(3)).collect(),
+        (0..w * h).map(|_| rng.below(2) * 65535).collect(),
+    ];
+    for data in &patterns {
+        let m = MosaicView::new(data, w, h, w, 16, 0, 65535).unwrap();
+        for denoise in DENOISERS {
+            let cfg = DemosaicConfig {
+                denoise,
+                ..Default::default()
+            };
+            let want = reference::demosaic(&m, CfaTile::default(), &cfg).unwrap();
+            for isa in Isa::all_supported() {
+                let cfg = DemosaicConfig { isa, ..cfg };
+                let mut d = Demosaicer::new(w, h, CfaTile::default(), cfg).unwrap();
+                let mut got = Rgbp::new(w, h);
+                d.process(&m, &mut got).unwrap();
+                for c in Channel::ALL {
+                    assert_eq!(
+                        got.plane(c).data(),
+                        want.plane(c).data(),
+                        "{denoise:?} {isa} {c:?}"
+                    );
                 }
             }
         }
