@@ -9,9 +9,10 @@
 //! b(l, tm)  = tm(hdr(l)) s+(Y, l_cones)
 //! ```
 //!
-//! with `c_cones`, `c_rods` as in [`super::display`] (`c_rods` depends on `l` through the pupil
-//! that converts to trolands). Video (model.md section 9): with `l(t)` the viewer's state and
-//! `l(inf)` the goal,
+//! with `c_cones`, `c_rods` as in [`super::display`]. `c_rods` (the Purkinje shift) is the
+//! same in both renderings of a frame: they share one pupil, the goal's (docs/model.md,
+//! "Pupil"), so [`Kernel`] holds one [`PurkinjeF32`] and a pixel computes the shift once.
+//! Video (model.md section 9): with `l(t)` the viewer's state and `l(inf)` the goal,
 //!
 //! ```text
 //! kappa = Y(b(l(t), id)) / Y(b(l(inf), id))      (0 where the denominator is <= 0)
@@ -228,12 +229,12 @@ impl PurkinjeF32 {
     }
 }
 
-/// One rendering's thresholds as the pixel kernel uses them.
+/// One rendering's thresholds as the pixel kernel uses them (its `s-` and `s+` of cones and
+/// rods; the Purkinje shift is the frame's, [`Kernel::purkinje`]).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Rendering {
     pub cones: ScaleF32,
     pub rods: ScaleF32,
-    pub purkinje: PurkinjeF32,
 }
 
 /// Everything the per-pixel kernel needs for one frame.
@@ -243,6 +244,8 @@ pub struct Kernel {
     pub cones: PixelMatrix,
     /// Purkinje shift -> RGB (reference gains).
     pub rods: PixelMatrix,
+    /// The Purkinje shift of both renderings: one pupil, the goal's (docs/model.md, "Pupil").
+    pub purkinje: PurkinjeF32,
     /// The fully adapted rendering `l(inf)`.
     pub goal: Rendering,
     /// The current rendering `l(t)`; `None` when it equals the goal (kappa = 1).
@@ -264,15 +267,25 @@ pub struct PixelOut {
 }
 
 impl Kernel {
-    /// `(hdr, Y(hdr), s+)` of one rendering.
+    /// The rod term of a pixel, shared by both renderings: `(c_rods, Y(c_rods))`, before
+    /// each rendering's `s-` of R.
+    #[inline(always)]
+    fn rod_term(&self, lmsr: [f32; 4]) -> ([f32; 3], f32) {
+        // Branch-free: the shift is computed for every pixel and weighted by s- (0 where the
+        // rods see nothing), so the pixel loop vectorises.
+        let shift = self.purkinje.shift(lmsr);
+        (self.rods.apply(shift), self.rods.luminance(shift))
+    }
+
+    /// `(hdr, Y(hdr), s+)` of one rendering, from the pixel's cone and rod terms.
     #[inline(always)]
     fn one(
         &self,
         r: &Rendering,
         lmsr: [f32; 4],
         y: f32,
-        cc: [f32; 3],
-        ycc: f32,
+        (cc, ycc): ([f32; 3], f32),
+        (cr, ycr): ([f32; 3], f32),
     ) -> ([f32; 3], f32, f32) {
         let (smc, sp) = if self.mode == Mode::Scotopic {
             (0.0, 1.0)
@@ -284,16 +297,12 @@ impl Kernel {
         } else {
             r.rods.minus(lmsr[3])
         };
-        // Branch-free: the shift is computed for every pixel and weighted by s- (0 where the
-        // rods see nothing), so the pixel loop vectorises.
-        let shift = r.purkinje.shift(lmsr);
-        let cr = self.rods.apply(shift);
         let hdr = [
             cc[0] * smc + cr[0] * smr,
             cc[1] * smc + cr[1] * smr,
             cc[2] * smc + cr[2] * smr,
         ];
-        let lum = ycc * smc + self.rods.luminance(shift) * smr;
+        let lum = ycc * smc + ycr * smr;
         (hdr, lum, sp)
     }
 
@@ -321,8 +330,8 @@ impl Kernel {
     /// [`Kernel::pixel`] when `now` is `None` (kappa = 1): one rendering.
     #[inline(always)]
     pub fn pixel_adapted(&self, lmsr: [f32; 4], y: f32) -> PixelOut {
-        let (cc, ycc) = self.cones(lmsr);
-        let (hdr, lum, sp) = self.one(&self.goal, lmsr, y, cc, ycc);
+        let (cones, rods) = (self.cones(lmsr), self.rod_term(lmsr));
+        let (hdr, lum, sp) = self.one(&self.goal, lmsr, y, cones, rods);
         let visible = lum > 0.0;
         PixelOut {
             hdr,
@@ -335,9 +344,9 @@ impl Kernel {
     /// [`Kernel::pixel`] with the current rendering `now` (the video rule).
     #[inline(always)]
     pub fn pixel_adapting(&self, now: &Rendering, lmsr: [f32; 4], y: f32) -> PixelOut {
-        let (cc, ycc) = self.cones(lmsr);
-        let (hdr, lum, sp) = self.one(&self.goal, lmsr, y, cc, ycc);
-        let (_, lum_t, sp_t) = self.one(now, lmsr, y, cc, ycc);
+        let (cones, rods) = (self.cones(lmsr), self.rod_term(lmsr));
+        let (hdr, lum, sp) = self.one(&self.goal, lmsr, y, cones, rods);
+        let (_, lum_t, sp_t) = self.one(now, lmsr, y, cones, rods);
         let num = lum_t.max(0.0) * sp_t;
         // Selects, not branches: a pixel with no luminance at l(inf) gets post = kappa = 0.
         let visible = lum > 0.0;
@@ -424,11 +433,11 @@ mod tests {
         let rendering = |(c, r): (f64, f64)| Rendering {
             cones: ScaleF32::new(&ScalingParams::default(), c).unwrap(),
             rods: ScaleF32::new(&ScalingParams::default(), r).unwrap(),
-            purkinje: PurkinjeF32::new(&PurkinjeParams::default(), 20.0).unwrap(),
         };
         Kernel {
             cones: d.pixel_matrix(d.reference_gains()),
             rods: d.pixel_matrix(d.reference_gains()),
+            purkinje: PurkinjeF32::new(&PurkinjeParams::default(), 20.0).unwrap(),
             goal: rendering(goal),
             now: now.map(rendering),
             mode,

@@ -11,7 +11,9 @@
 //! - every per-frame constant is folded once per frame into a [`Frame`]: the pupil area and
 //!   the troland factors into the gain-control terms, the Purkinje opponent algebra (Eq. 28-32)
 //!   and the rod display matrix into one 3x3 matrix on the three gain-control values, the rod
-//!   saturation into one reciprocal;
+//!   saturation into one reciprocal. Both renderings take the goal's pupil (docs/model.md,
+//!   "Pupil"), so the gain control and the rod term are computed once per pixel, where either
+//!   rendering's rods see something;
 //! - the lane loops are branch-free (selects compile to blends), with
 //!   [`fastmath`] instead of libm (`exp2` by magic-number rounding and a degree-5 polynomial,
 //!   `log2` by a division-free degree-8 polynomial on the mantissa, fused multiply-adds in the
@@ -40,8 +42,11 @@
 //!   the counters stay in registers over the row, the helpers' constants are held as
 //!   loop-invariant vectors (not re-broadcast at each use), and a row's last partial block
 //!   is a whole block moved back to end at the row's end. Blocks where some `s+` fires run
-//!   `avx2::block`. The same bits as `avx2::block` (`render/tests.rs` checks it): 57.5 -> 41
-//!   instructions per pixel.
+//!   `avx2::block`. The sides come from one vector test (`avx2::Decide`: the block's least
+//!   and largest Y and R against seven thresholds, one lane mask, a table to the body's
+//!   index, one jump table); the saturation mask is applied after the body, only on blocks
+//!   that have a saturated pixel (`avx2::masked`). The same bits as `avx2::block`
+//!   (`render/tests.rs` checks it): 57.5 -> 41 -> 28 instructions per pixel.
 
 // Lane loops index several fixed-size arrays by the lane (reads clearer than zips of five
 // iterators, and vectorises the same); comparisons are written negated on purpose where NaN
@@ -59,11 +64,20 @@ use crate::isa::Isa;
 /// of one row usually share their side of a threshold).
 pub(crate) const N: usize = 16;
 
-/// One rendering's constants in the form the block code uses.
+/// Everything the block kernel needs for one frame (built once per frame from [`Kernel`]).
+/// The gain control and the rod term's constants are the frame's: both renderings take the
+/// goal's pupil (docs/model.md, "Pupil"), so the kernels compute Eq. 27's `p_c` and the rod
+/// luminance once per pixel; the renderings differ only in their thresholds.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub(crate) struct Rend {
-    pub(crate) cones: ScaleF32,
-    pub(crate) rods: ScaleF32,
+pub(crate) struct Frame {
+    mode: Mode,
+    cones: PixelMatrix,
+    /// `1 / half_saturation` of the rod saturation (0 without saturation): `r_eff = R / (1 +
+    /// R / h)`, the same as `R h / (h + R)`.
+    inv_h: f32,
+    /// Eq. 27's exponent, and whether it is the default -0.5 (then `rsqrt`).
+    exponent: f32,
+    sqrt: bool,
     /// `0.33 A` (gain times pupil area): the cone trolands' share of Eq. 27's bracket.
     ga: f32,
     /// `0.33 kappa_c A`: the rod trolands' share, per cone class.
@@ -74,11 +88,18 @@ pub(crate) struct Rend {
     k: [[f32; 3]; 3],
     /// The luminance row of `k`.
     kl: [f32; 3],
+    /// `k / 2` and `kl / 2` (exact): the AVX2 code's weights of `2 p_c`, which its Newton
+    /// step gives one multiply sooner.
+    kh: [[f32; 3]; 3],
+    klh: [f32; 3],
+    goal: Rendering,
+    now: Option<Rendering>,
 }
 
-impl Rend {
-    fn new(r: &Rendering, rods: &PixelMatrix) -> Rend {
-        let p: &PurkinjeF32 = &r.purkinje;
+impl Frame {
+    pub(crate) fn new(k: &Kernel) -> Frame {
+        let p: &PurkinjeF32 = &k.purkinje;
+        let rods = &k.rods;
         // The shift per unit r_eff for p = e_j (linear in p): Eq. 27's 1/m_c, 29-32.
         let t: [[f64; 3]; 3] = std::array::from_fn(|j| {
             let mut g = [0.0f64; 3];
@@ -91,7 +112,7 @@ impl Rend {
             let o3 = f64::from(p.z) * lum;
             [0.5 * (o3 - o1), 0.5 * (o1 + o3), o2 + o3]
         });
-        let k: [[f32; 3]; 3] = std::array::from_fn(|i| {
+        let km: [[f32; 3]; 3] = std::array::from_fn(|i| {
             std::array::from_fn(|j| {
                 (0..3)
                     .map(|c| f64::from(rods.m[i][c]) * t[j][c])
@@ -102,57 +123,21 @@ impl Rend {
             (0..3).map(|c| f64::from(rods.y[c]) * t[j][c]).sum::<f64>() as f32
         });
         let ga = f64::from(p.gain) * f64::from(p.area);
-        Rend {
-            cones: r.cones,
-            rods: r.rods,
-            ga: ga as f32,
-            gk: p.kappa.map(|k| (ga * f64::from(k)) as f32),
-            k,
-            kl,
-        }
-    }
-}
-
-/// Everything the block kernel needs for one frame (built once per frame from [`Kernel`]).
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub(crate) struct Frame {
-    mode: Mode,
-    cones: PixelMatrix,
-    /// `1 / half_saturation` of the rod saturation (0 without saturation): `r_eff = R / (1 +
-    /// R / h)`, the same as `R h / (h + R)`.
-    inv_h: f32,
-    /// Eq. 27's exponent, and whether it is the default -0.5 (then `rsqrt`).
-    exponent: f32,
-    sqrt: bool,
-    goal: Rend,
-    now: Option<Rend>,
-    /// Whether the two renderings have the same gain control (equal pupils: a fixed pupil,
-    /// or the same cone threshold): the current rendering then reuses the goal's `p_c`.
-    share_gain: bool,
-}
-
-impl Frame {
-    pub(crate) fn new(k: &Kernel) -> Frame {
-        let p = &k.goal.purkinje;
-        let goal = Rend::new(&k.goal, &k.rods);
-        let now = k.now.as_ref().map(|r| Rend::new(r, &k.rods));
-        let share_gain = now.is_some_and(|n| n.ga == goal.ga && n.gk == goal.gk && n.kl == goal.kl);
         Frame {
             mode: k.mode,
             cones: k.cones,
             inv_h: p.half_saturation.map_or(0.0, |h| 1.0 / h),
             exponent: p.exponent,
             sqrt: p.sqrt_path,
-            goal,
-            now,
-            share_gain,
+            ga: ga as f32,
+            gk: p.kappa.map(|k| (ga * f64::from(k)) as f32),
+            k: km,
+            kl,
+            kh: km.map(|r| r.map(|v| 0.5 * v)),
+            klh: kl.map(|v| 0.5 * v),
+            goal: k.goal,
+            now: k.now,
         }
-    }
-
-    /// Whether the current rendering reuses the goal's gain control.
-    #[cfg(test)]
-    pub(crate) fn shares_gain(&self) -> bool {
-        self.share_gain
     }
 }
 
@@ -288,36 +273,25 @@ impl BlockOut {
     }
 }
 
-/// The scaling factors and rod terms of one rendering for a block.
+/// The scaling factors of one rendering for a block.
 struct Terms {
     /// Whether some lane's `s+` is not 1 (else `sp` is all 1 and kappa = post).
     plus_active: bool,
     /// Whether the cone term is computed (false only in scotopic mode: then 0).
     cones: bool,
-    /// Whether some lane's rods are above `t0` (else `s-` of R, `p` and `rod_lum` are 0 and
-    /// the rod term is skipped).
+    /// Whether some lane's rods are above `t0` (else `s-` of R is 0 and the rod term is
+    /// skipped).
     rods: bool,
     smc: [f32; N],
     sp: [f32; N],
     smr: [f32; N],
-    /// `r_eff * kl . p` (the rod luminance before `s-`).
-    rod_lum: [f32; N],
-    /// Eq. 27's `p_c` (only where `rods`).
-    p: [[f32; N]; 3],
 }
 
-/// The terms of one rendering `rd` for a block. (Built and returned by value: LLVM keeps the
-/// arrays in registers; filling a caller's struct in place measured 13% more instructions.)
+/// The scaling factors of one rendering `rd` for a block. (Built and returned by value: LLVM
+/// keeps the arrays in registers; filling a caller's struct in place measured 13% more
+/// instructions.)
 #[inline(always)]
-fn terms<O: Ops>(
-    f: &Frame,
-    rd: &Rend,
-    inp: &BlockIn<'_>,
-    c: &[[f32; N]; 3],
-    reff: &[f32; N],
-    want_plus: bool,
-    shared_p: Option<&[[f32; N]; 3]>,
-) -> Terms {
+fn terms<O: Ops>(f: &Frame, rd: &Rendering, inp: &BlockIn<'_>, want_plus: bool) -> Terms {
     let mut t = Terms {
         plus_active: false,
         cones: f.mode != Mode::Scotopic,
@@ -325,8 +299,6 @@ fn terms<O: Ops>(
         smc: [0.0; N],
         sp: [1.0; N],
         smr: [0.0; N],
-        rod_lum: [0.0; N],
-        p: [[0.0; N]; 3],
     };
     if f.mode != Mode::Scotopic {
         let _ = minus_block::<O>(&rd.cones, inp.y, &mut t.smc);
@@ -338,42 +310,40 @@ fn terms<O: Ops>(
         // Some lane above t0 (else every lane's s- is exactly 0). Where every lane's taper
         // underflows to 0 the rod term is still computed and multiplied by 0: it is finite,
         // so it adds exactly 0.
-        let seen = minus_block::<O>(&rd.rods, inp.r, &mut t.smr);
-        t.rods = seen;
-        if let (true, Some(p)) = (seen, shared_p) {
-            t.p = *p;
-        } else if seen {
-            // The exponent's test outside the channel loop, so that the loop unrolls.
-            if f.sqrt {
-                for ch in 0..3 {
-                    let (ga, gk) = (rd.ga, rd.gk[ch]);
-                    let p = &mut t.p[ch];
-                    for i in 0..N {
-                        p[i] = 1.0 + ga * c[ch][i] + gk * reff[i];
-                    }
-                    O::rsqrt(p);
-                }
-            } else {
-                for ch in 0..3 {
-                    let (ga, gk) = (rd.ga, rd.gk[ch]);
-                    let p = &mut t.p[ch];
-                    for i in 0..N {
-                        p[i] = fastmath::powf_with::<O>(
-                            1.0 + ga * c[ch][i] + gk * reff[i],
-                            f.exponent,
-                        );
-                    }
-                }
-            }
-        }
-        if seen {
+        t.rods = minus_block::<O>(&rd.rods, inp.r, &mut t.smr);
+    }
+    t
+}
+
+/// Eq. 27's `p_c` of a block (the frame's gain control, shared by both renderings) and the
+/// rod luminance before `s-`, `r_eff * kl . p`.
+#[inline(always)]
+fn gain_block<O: Ops>(f: &Frame, c: &[[f32; N]; 3], reff: &[f32; N]) -> ([[f32; N]; 3], [f32; N]) {
+    let mut p = [[0.0f32; N]; 3];
+    // The exponent's test outside the channel loop, so that the loop unrolls.
+    if f.sqrt {
+        for ch in 0..3 {
+            let (ga, gk) = (f.ga, f.gk[ch]);
+            let p = &mut p[ch];
             for i in 0..N {
-                t.rod_lum[i] =
-                    reff[i] * (rd.kl[0] * t.p[0][i] + rd.kl[1] * t.p[1][i] + rd.kl[2] * t.p[2][i]);
+                p[i] = 1.0 + ga * c[ch][i] + gk * reff[i];
+            }
+            O::rsqrt(p);
+        }
+    } else {
+        for ch in 0..3 {
+            let (ga, gk) = (f.ga, f.gk[ch]);
+            let p = &mut p[ch];
+            for i in 0..N {
+                p[i] = fastmath::powf_with::<O>(1.0 + ga * c[ch][i] + gk * reff[i], f.exponent);
             }
         }
     }
-    t
+    let mut rod_lum = [0.0f32; N];
+    for i in 0..N {
+        rod_lum[i] = reff[i] * (f.kl[0] * p[0][i] + f.kl[1] * p[1][i] + f.kl[2] * p[2][i]);
+    }
+    (p, rod_lum)
 }
 
 /// Algorithm 1 at `l(inf)` and kappa for one block. `FULL = false` computes only `lum` and
@@ -410,13 +380,27 @@ pub(crate) fn block<O: Ops, const FULL: bool>(f: &Frame, inp: &BlockIn<'_>, o: &
             ycc[i] = cy[0] * inp.l[i] + cy[1] * inp.m[i] + cy[2] * inp.s[i];
         }
     }
-    let g = terms::<O>(f, &f.goal, inp, &c, &reff, FULL, None);
+    let g = terms::<O>(f, &f.goal, inp, FULL);
+    // (No closures here: a closure is not inlined into the target-feature copies and would
+    // be compiled for the baseline instruction set.)
+    let t = match (&f.now, FULL) {
+        (Some(rd), true) => Some(terms::<O>(f, rd, inp, true)),
+        _ => None,
+    };
+    // The gain control once, where some rendering's rods see something (each rendering's
+    // rod term is skipped, i.e. exactly 0, where its own do not).
+    let (p, rod_lum) = if g.rods || t.as_ref().is_some_and(|t| t.rods) {
+        gain_block::<O>(f, &c, &reff)
+    } else {
+        ([[0.0; N]; 3], [0.0; N])
+    };
     for i in 0..N {
-        o.lum[i] = ycc[i] * g.smc[i] + g.rod_lum[i] * g.smr[i];
+        let rod = if g.rods { rod_lum[i] * g.smr[i] } else { 0.0 };
+        o.lum[i] = ycc[i] * g.smc[i] + rod;
     }
     if FULL {
         let cm = f.cones.m;
-        let k = f.goal.k;
+        let k = f.k;
         // Each term only where some lane has it (the skipped one is exactly 0).
         for ch in 0..3 {
             let out = &mut o.rgb[ch];
@@ -430,28 +414,24 @@ pub(crate) fn block<O: Ops, const FULL: bool>(f: &Frame, inp: &BlockIn<'_>, o: &
             }
             if g.rods {
                 for i in 0..N {
-                    let rod = reff[i]
-                        * (k[ch][0] * g.p[0][i] + k[ch][1] * g.p[1][i] + k[ch][2] * g.p[2][i]);
+                    let rod =
+                        reff[i] * (k[ch][0] * p[0][i] + k[ch][1] * p[1][i] + k[ch][2] * p[2][i]);
                     out[i] += rod * g.smr[i];
                 }
             }
         }
     }
-    // (No closures here: a closure is not inlined into the target-feature copies and would
-    // be compiled for the baseline instruction set.)
-    let mut now = None;
-    if FULL {
-        if let Some(rd) = &f.now {
-            // Equal pupils: the goal's gain control, where it computed one.
-            let shared = (f.share_gain && g.rods).then_some(&g.p);
-            let t = terms::<O>(f, rd, inp, &c, &reff, true, shared);
+    let now = match &t {
+        Some(t) => {
             let mut lum_t = [0.0f32; N];
             for i in 0..N {
-                lum_t[i] = pos(ycc[i] * t.smc[i] + t.rod_lum[i] * t.smr[i]) * t.sp[i];
+                let rod = if t.rods { rod_lum[i] * t.smr[i] } else { 0.0 };
+                lum_t[i] = pos(ycc[i] * t.smc[i] + rod) * t.sp[i];
             }
-            now = Some(lum_t);
+            Some(lum_t)
         }
-    }
+        None => None,
+    };
     // Most blocks have no saturated pixel (one 16-byte test).
     let unmasked = no_mask(inp.mask);
     if !unmasked {
@@ -541,7 +521,7 @@ pub(crate) fn block<O: Ops, const FULL: bool>(f: &Frame, inp: &BlockIn<'_>, o: &
 /// lane loops into 8 + 4 + 2 + 1 + 1-wide pieces.
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
-    use super::{fastmath, BlockIn, BlockOut, Frame, Mode, Rend, ScaleF32, N};
+    use super::{fastmath, BlockIn, BlockOut, Frame, Mode, Rendering, ScaleF32, N};
 
     // The decisions read a block as two vectors.
     const _: () = assert!(N == 16);
@@ -596,7 +576,7 @@ mod avx2 {
 
     impl Sides {
         #[inline(always)]
-        fn of(f: &Frame, rd: &Rend, inp: &BlockIn<'_>, want_plus: bool) -> Sides {
+        fn of(f: &Frame, rd: &Rendering, inp: &BlockIn<'_>, want_plus: bool) -> Sides {
             let cones = f.mode != Mode::Scotopic;
             Sides {
                 cones: if cones {
@@ -635,7 +615,7 @@ mod avx2 {
         one: F,
         max: F,
         half: F,
-        three_half: F,
+        three: F,
         exp_lo: F,
         exp_hi: F,
         magic: F,
@@ -649,7 +629,6 @@ mod avx2 {
         log_p: [F; 8],
         neg_min_pos: F,
         forty: F,
-        log2e: F,
         min_pos: F,
         inf: F,
         neg_inf: F,
@@ -664,7 +643,7 @@ mod avx2 {
                     one: sp(1.0),
                     max: sp(f32::MAX),
                     half: sp(0.5),
-                    three_half: sp(1.5),
+                    three: sp(3.0),
                     exp_lo: sp(-126.0),
                     exp_hi: sp(127.0),
                     magic: sp(fastmath::ROUND_MAGIC),
@@ -677,8 +656,7 @@ mod avx2 {
                     sqrt2: sp(std::f32::consts::SQRT_2),
                     log_p: fastmath::LOG2_P.map(|c| sp(c)),
                     neg_min_pos: sp(-f32::MIN_POSITIVE),
-                    forty: sp(40.0),
-                    log2e: sp(std::f32::consts::LOG2_E),
+                    forty: sp(40.0 * std::f32::consts::LOG2_E),
                     min_pos: sp(f32::MIN_POSITIVE),
                     inf: sp(f32::INFINITY),
                     neg_inf: sp(f32::NEG_INFINITY),
@@ -704,14 +682,14 @@ mod avx2 {
         }
     }
 
-    /// `1 / sqrt(x)` (as `simd::Avx2::rsqrt`).
+    /// `2 / sqrt(x)`: the estimate and one Newton step as `y (3 - x y^2)` (`simd::Avx2::rsqrt`
+    /// without its halving multiply; the callers' weights hold the 1/2, [`Frame::kh`]).
     #[inline(always)]
-    unsafe fn rsqrt(k: &K, x: F) -> F {
+    unsafe fn rsqrt2(k: &K, x: F) -> F {
         unsafe {
             let v = _mm256_min_ps(x, k.max);
             let y = _mm256_rsqrt_ps(v);
-            let h = _mm256_mul_ps(k.half, v);
-            let t = _mm256_fnmadd_ps(_mm256_mul_ps(h, y), y, k.three_half);
+            let t = _mm256_fnmadd_ps(_mm256_mul_ps(v, y), y, k.three);
             _mm256_mul_ps(y, t)
         }
     }
@@ -719,9 +697,17 @@ mod avx2 {
     /// `fastmath::exp2_with` on 8 lanes.
     #[inline(always)]
     unsafe fn exp2(k: &K, x: F) -> F {
+        // max/min return their second operand on NaN: NaN counts as -126 (the max again in
+        // `exp2_below` changes nothing).
+        unsafe { exp2_below(k, _mm256_min_ps(_mm256_max_ps(x, k.exp_lo), k.exp_hi)) }
+    }
+
+    /// [`exp2`] of `x` at most 127 (no upper clamp).
+    #[inline(always)]
+    unsafe fn exp2_below(k: &K, x: F) -> F {
         unsafe {
-            // max/min return their second operand on NaN: NaN counts as -126.
-            let x = _mm256_min_ps(_mm256_max_ps(x, k.exp_lo), k.exp_hi);
+            // max returns its second operand on NaN: NaN counts as -126.
+            let x = _mm256_max_ps(x, k.exp_lo);
             let big = _mm256_add_ps(x, k.magic);
             let n = _mm256_sub_ps(big, k.magic);
             let f = _mm256_sub_ps(x, n);
@@ -774,12 +760,13 @@ mod avx2 {
             }
             let a = _mm256_sub_ps(x, sp(s.t0));
             let b = _mm256_sub_ps(x, sp(s.t1));
-            let q = _mm256_mul_ps(sp(s.w), _mm256_add_ps(a, b));
+            // z in base 2 (log2(e) z, log2(e) taken into w) against the cap of 40 in base e.
+            let q = _mm256_mul_ps(sp(s.w * std::f32::consts::LOG2_E), _mm256_add_ps(a, b));
             // min returns its second operand on NaN: -MIN_POSITIVE, as the select.
             let d = rcp(k, _mm256_min_ps(_mm256_mul_ps(a, b), k.neg_min_pos));
             let z = _mm256_mul_ps(q, d);
             let zc = _mm256_min_ps(z, k.forty);
-            let e = rcp(k, _mm256_add_ps(exp2(k, _mm256_mul_ps(zc, k.log2e)), k.one));
+            let e = rcp(k, _mm256_add_ps(exp2_below(k, zc), k.one));
             let v = _mm256_and_ps(_mm256_cmp_ps::<_CMP_LT_OQ>(z, k.forty), e);
             let v = _mm256_and_ps(_mm256_cmp_ps::<_CMP_GT_OQ>(x, sp(s.t0)), v);
             _mm256_blendv_ps(v, k.one, _mm256_cmp_ps::<_CMP_GE_OQ>(x, sp(s.t1)))
@@ -826,14 +813,15 @@ mod avx2 {
         }
     }
 
-    /// Eq. 27's `p_c` (exponent -0.5).
+    /// Twice Eq. 27's `p_c` (exponent -0.5; the frame's gain control, both renderings'),
+    /// for the halved weights `kh`, `klh`.
     #[inline(always)]
-    unsafe fn gain(k: &K, rd: &Rend, c: &[F; 3], reff: F) -> [F; 3] {
+    unsafe fn gain(k: &K, f: &Frame, c: &[F; 3], reff: F) -> [F; 3] {
         unsafe {
             let mut p = [_mm256_setzero_ps(); 3];
             for ch in 0..3 {
-                let b = _mm256_fmadd_ps(sp(rd.ga), c[ch], k.one);
-                p[ch] = rsqrt(k, _mm256_fmadd_ps(sp(rd.gk[ch]), reff, b));
+                let b = _mm256_fmadd_ps(sp(f.ga), c[ch], k.one);
+                p[ch] = rsqrt2(k, _mm256_fmadd_ps(sp(f.gk[ch]), reff, b));
             }
             p
         }
@@ -875,6 +863,7 @@ mod avx2 {
             (Some(rd), true) => Some((rd, Sides::of(f, rd, inp, true))),
             _ => None,
         };
+        let seen = goal.rods_seen() || now.is_some_and(|(_, sn)| sn.rods_seen());
         let unmasked = super::no_mask(inp.mask);
         let cones = f.mode != Mode::Scotopic;
         // SAFETY (whole block): loads and stores at h * 8 .. h * 8 + 8 <= N of N-lane arrays;
@@ -909,9 +898,10 @@ mod avx2 {
                 let smc = minus(k, &f.goal.cones, goal.cones, y);
                 let smr = minus(k, &f.goal.rods, goal.rods, r);
                 let spl = plus(k, &f.goal.cones, goal.plus, y);
-                let (p, rl) = if goal.rods_seen() {
-                    let p = gain(k, &f.goal, &c, reff);
-                    let rl = dot_r(&f.goal.kl, &p, reff);
+                // The gain control once, where some rendering's rods see something.
+                let (p, rl) = if seen {
+                    let p = gain(k, f, &c, reff);
+                    let rl = dot_r(&f.klh, &p, reff);
                     (p, rl)
                 } else {
                     ([zero; 3], zero)
@@ -939,7 +929,7 @@ mod avx2 {
                     continue;
                 }
                 let cm = f.cones.m;
-                let km = f.goal.k;
+                let km = f.kh;
                 for ch in 0..3 {
                     let mut out = if cones {
                         times(dot3(&cm[ch], l, m, s), smc, goal.cones)
@@ -952,21 +942,14 @@ mod avx2 {
                     _mm256_storeu_ps(o.rgb[ch].as_mut_ptr().add(off), _mm256_and_ps(keep, out));
                 }
                 let visible = _mm256_cmp_ps::<_CMP_GT_OQ>(lum, zero);
-                let counted = _mm256_cmp_ps::<_CMP_GT_OQ>(log, k.neg_inf);
+                // log > -inf exactly where valid (lg is finite there).
+                let counted = valid;
                 let (post, kappa) = match now {
                     Some((rd, sn)) => {
                         let smc_t = minus(k, &rd.cones, sn.cones, y);
                         let smr_t = minus(k, &rd.rods, sn.rods, r);
                         let sp_t = plus(k, &rd.cones, sn.plus, y);
-                        let rl_t = if !sn.rods_seen() {
-                            zero
-                        } else if f.share_gain && goal.rods_seen() {
-                            // Equal pupils: the same gain control and luminance row.
-                            rl
-                        } else {
-                            dot_r(&rd.kl, &gain(k, rd, &c, reff), reff)
-                        };
-                        let lum_t = times_add(rl_t, smr_t, sn.rods, times(ycc, smc_t, sn.cones));
+                        let lum_t = times_add(rl, smr_t, sn.rods, times(ycc, smc_t, sn.cones));
                         let num = _mm256_max_ps(lum_t, zero);
                         // s+ is exactly 1 where the block has no lane at t2.
                         let num = if sn.plus {
@@ -1045,25 +1028,161 @@ mod avx2 {
         }
     }
 
-    /// The side code of a cone taper: a block below `t0` computes the taper, which gives
-    /// exactly the 0 that the skip would (every lane at or below `t0` and below `t1`).
+    /// The block decisions of [`row`] as one vector test: the least and largest Y and R of a
+    /// block (two min / max pairs on the channels held at 0 or above, then a reduction of
+    /// the four vectors to `[max Y, -min Y, max R, -min R]`), one compare of the lanes
+    /// picked from those against seven thresholds, one lane mask: 25 instructions where ten
+    /// compare-and-test pairs and a branch tree took about 100 per block. The same sides as
+    /// [`side_v`] and [`any_plus_v`] (strict `>` as `>=` the next float up; NaN and
+    /// negative lanes held at 0 lie below every threshold, which [`Decide::new`] checks are
+    /// positive).
+    struct Decide {
+        /// The lanes of the reduced vector each threshold is compared with.
+        pick: __m256i,
+        thr: F,
+        sign: F,
+        /// Body index per lane mask ([`BODY_NOW`] or [`BODY_ADAPTED`]).
+        table: &'static [u8; 128],
+    }
+
+    /// Mask bits of [`Decide`]: some lane of either rendering at or above its cone `t2`
+    /// (`s+`: the block goes to [`fallback`]), then not every lane above the goal's and the
+    /// current cone `t1` (the taper), then per rods (goal, current) not every lane above
+    /// `t1` and some lane above `t0`.
+    const PLUS: usize = 1;
+
+    /// The body index of a lane mask: `(gc * 3 + gr) * 7 + n` with the cone side `gc` (0
+    /// above, 1 taper), the rod side code `gr` ([`B`], [`A`], [`T`]) and `n` 0 without a
+    /// current rendering, else `1 + 3 nc + nr` likewise; [`FALLBACK`] where `s+` fires.
+    const fn body_index(mask: usize, now: bool) -> u8 {
+        const fn rods(bits: usize) -> usize {
+            if bits & 1 == 0 {
+                A as usize
+            } else if bits & 2 == 0 {
+                B as usize
+            } else {
+                T as usize
+            }
+        }
+        if mask & PLUS != 0 {
+            return FALLBACK;
+        }
+        let gc = (mask >> 1) & 1;
+        let n = if now {
+            1 + 3 * ((mask >> 2) & 1) + rods(mask >> 5)
+        } else {
+            0
+        };
+        ((gc * 3 + rods(mask >> 3)) * 7 + n) as u8
+    }
+
+    /// The body index of a block whose `s+` fires.
+    const FALLBACK: u8 = 42;
+
+    const fn body_table(now: bool) -> [u8; 128] {
+        let mut t = [0u8; 128];
+        let mut i = 0;
+        while i < 128 {
+            t[i] = body_index(i, now);
+            i += 1;
+        }
+        t
+    }
+    static BODY_NOW: [u8; 128] = body_table(true);
+    static BODY_ADAPTED: [u8; 128] = body_table(false);
+
+    /// The least f32 above `v` (finite `v`; `f32::next_up` is newer than the crate's MSRV).
     #[inline(always)]
-    fn cone_code(s: &ScaleF32, side: Side) -> u8 {
-        match side {
-            Side::Above => A,
-            Side::Below if s.t0 < s.t1 => T,
-            Side::Below => B,
-            Side::Taper => T,
+    fn next_up(v: f32) -> f32 {
+        let b = v.to_bits();
+        if v == 0.0 {
+            f32::from_bits(1)
+        } else if v > 0.0 {
+            f32::from_bits(b + 1)
+        } else {
+            f32::from_bits(b - 1)
         }
     }
 
-    /// The side code of a rod taper.
-    #[inline(always)]
-    fn rod_code(side: Side) -> u8 {
-        match side {
-            Side::Below => B,
-            Side::Above => A,
-            Side::Taper => T,
+    impl Decide {
+        /// The frame's thresholds; `None` where the vector test would not give the sides of
+        /// [`side_v`] (a threshold not positive and finite, or a cone taper of no width,
+        /// whose blocks below `t0` go to [`fallback`]): the row then runs [`block`].
+        #[inline(always)]
+        unsafe fn new(f: &Frame) -> Option<Decide> {
+            let ok = |s: &ScaleF32| {
+                s.t0 >= 0.0 && s.t0 < s.t1 && s.t1.is_finite() && s.t2 > 0.0 && s.t2.is_finite()
+            };
+            let rods_ok = |s: &ScaleF32| s.t0 >= 0.0 && s.t1 > 0.0 && s.t1.is_finite();
+            let g = &f.goal;
+            if !(ok(&g.cones) && rods_ok(&g.rods)) {
+                return None;
+            }
+            // (x > t) is (x >= next_up(t)) for every non-NaN x; `-min >= next_up(-t1)` is
+            // `min < t1`. NaN thresholds never hold (no current rendering).
+            let (plus, nc1, nr1, nr0) = match &f.now {
+                Some(n) => {
+                    if !(ok(&n.cones) && rods_ok(&n.rods)) {
+                        return None;
+                    }
+                    (
+                        g.cones.t2.min(n.cones.t2),
+                        next_up(-n.cones.t1),
+                        next_up(-n.rods.t1),
+                        next_up(n.rods.t0),
+                    )
+                }
+                None => (g.cones.t2, f32::NAN, f32::NAN, f32::NAN),
+            };
+            // SAFETY: plain AVX register set-up (the caller's contract: AVX2).
+            unsafe {
+                Some(Decide {
+                    pick: _mm256_setr_epi32(0, 1, 1, 3, 2, 3, 2, 0),
+                    thr: _mm256_setr_ps(
+                        plus,
+                        next_up(-g.cones.t1),
+                        nc1,
+                        next_up(-g.rods.t1),
+                        next_up(g.rods.t0),
+                        nr1,
+                        nr0,
+                        f32::NAN,
+                    ),
+                    sign: _mm256_set1_ps(-0.0),
+                    table: if f.now.is_some() {
+                        &BODY_NOW
+                    } else {
+                        &BODY_ADAPTED
+                    },
+                })
+            }
+        }
+
+        /// The body index of the block of Y `ys` and R `r`.
+        #[inline(always)]
+        unsafe fn body(&self, ys: [F; 2], r: [F; 2]) -> u8 {
+            unsafe {
+                let zero = _mm256_setzero_ps();
+                // max returns its second operand on NaN: NaN to 0.
+                let (y0, y1) = (_mm256_max_ps(ys[0], zero), _mm256_max_ps(ys[1], zero));
+                let (r0, r1) = (_mm256_max_ps(r[0], zero), _mm256_max_ps(r[1], zero));
+                let a = _mm256_max_ps(y0, y1);
+                let b = _mm256_xor_ps(_mm256_min_ps(y0, y1), self.sign);
+                let c = _mm256_max_ps(r0, r1);
+                let d = _mm256_xor_ps(_mm256_min_ps(r0, r1), self.sign);
+                // (a, b) and (c, d) pairwise, then the four of each 128-bit lane, then both.
+                let ab = _mm256_max_ps(_mm256_unpacklo_ps(a, b), _mm256_unpackhi_ps(a, b));
+                let cd = _mm256_max_ps(_mm256_unpacklo_ps(c, d), _mm256_unpackhi_ps(c, d));
+                let (abd, cdd) = (_mm256_castps_pd(ab), _mm256_castps_pd(cd));
+                let u = _mm256_max_ps(
+                    _mm256_castpd_ps(_mm256_unpacklo_pd(abd, cdd)),
+                    _mm256_castpd_ps(_mm256_unpackhi_pd(abd, cdd)),
+                );
+                let v = _mm256_max_ps(u, _mm256_permute2f128_ps::<1>(u, u));
+                let lanes = _mm256_permutevar8x32_ps(v, self.pick);
+                let m = _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_GE_OQ>(lanes, self.thr));
+                self.table[(m & 127) as usize]
+            }
         }
     }
 
@@ -1092,7 +1211,8 @@ mod avx2 {
     /// for bit (the same operations: a cone block below `t0` computes the taper, which is
     /// exactly the skip's 0). Adds to the per-lane counters `visible` and `kappa` as
     /// `FullStore` does; returns the first pixel not done: `w`, or 0 for rows shorter than a
-    /// block and modes other than `Mode::Full` (nothing done).
+    /// block, modes other than `Mode::Full` and thresholds [`Decide`] cannot take (nothing
+    /// done).
     ///
     /// # Safety
     /// The CPU must have AVX2 and FMA.
@@ -1115,6 +1235,12 @@ mod avx2 {
         if f.mode != Mode::Full || !fits {
             return 0;
         }
+        // SAFETY: the caller's contract (AVX2).
+        let Some(dec) = (unsafe { Decide::new(f) }) else {
+            return 0;
+        };
+        // The current rendering of the `NOW` bodies (the goal stands in for the others).
+        let n = f.now.as_ref().unwrap_or(&f.goal);
         let p = RowPtr {
             l: l.as_ptr(),
             m: m.as_ptr(),
@@ -1171,24 +1297,12 @@ mod avx2 {
                 } else {
                     [_mm256_loadu_ps(p.y.add(x)), _mm256_loadu_ps(p.y.add(x + 8))]
                 };
-                let g = &f.goal;
-                let gplus = any_plus_v(&g.cones, ys[0], ys[1]);
-                let gc = cone_code(&g.cones, side_v(&g.cones, ys[0], ys[1]));
-                let gr = rod_code(side_v(&g.rods, r0, r1));
-                let mut plus = gplus || gc == B;
-                let now = match &f.now {
-                    None => None,
-                    Some(n) => {
-                        plus |= any_plus_v(&n.cones, ys[0], ys[1]);
-                        let nc = cone_code(&n.cones, side_v(&n.cones, ys[0], ys[1]));
-                        plus |= nc == B;
-                        Some((nc, rod_code(side_v(&n.rods, r0, r1))))
+                let (kap, cnt) = match dec.body(ys, [r0, r1]) {
+                    FALLBACK => fallback(f, &p, x, ys),
+                    i => {
+                        let acc = dispatch(k, f, n, &p, x, ys, i);
+                        masked(k, &p, x, acc)
                     }
-                };
-                let (kap, cnt) = if plus {
-                    fallback(f, &p, x, ys)
-                } else {
-                    disp_gc(k, f, &p, x, ys, gc, gr, now)
                 };
                 if skip == 0 {
                     for h in 0..2 {
@@ -1265,64 +1379,92 @@ mod avx2 {
         }
     }
 
-    // The dispatch from the sides to the bodies, one level per side code.
+    /// The saturated lanes of a block that a body stored: what [`block`] gives them (lum,
+    /// RGB and post 0, log `-inf`, not counted), written over the body's values; one test
+    /// of the block's 16 mask bytes where none is set (nearly every block), instead of the
+    /// lane masks in every body.
     #[inline(always)]
-    #[allow(clippy::too_many_arguments)]
-    unsafe fn disp_gc(
-        k: &K,
-        f: &Frame,
-        p: &RowPtr,
-        x: usize,
-        ys: [F; 2],
-        gc: u8,
-        gr: u8,
-        now: Option<(u8, u8)>,
-    ) -> Acc {
+    unsafe fn masked(k: &K, p: &RowPtr, x: usize, mut acc: Acc) -> Acc {
         unsafe {
-            match gc {
-                A => disp_gr::<A>(k, f, p, x, ys, gr, now),
-                _ => disp_gr::<T>(k, f, p, x, ys, gr, now),
+            let mb = _mm_loadu_si128(p.mask.add(x) as *const __m128i);
+            if _mm_testz_si128(mb, mb) != 0 {
+                return acc;
             }
+            let bytes = [mb, _mm_srli_si128::<8>(mb)];
+            for h in 0..2 {
+                let off = x + 8 * h;
+                let keep = _mm256_castsi256_ps(_mm256_cmpeq_epi32(
+                    _mm256_cvtepu8_epi32(bytes[h]),
+                    _mm256_setzero_si256(),
+                ));
+                for q in [p.lum, p.rgb[0], p.rgb[1], p.rgb[2], p.post] {
+                    _mm256_storeu_ps(q.add(off), _mm256_and_ps(keep, _mm256_loadu_ps(q.add(off))));
+                }
+                let lg = _mm256_loadu_ps(p.log.add(off));
+                _mm256_storeu_ps(p.log.add(off), _mm256_blendv_ps(k.neg_inf, lg, keep));
+                acc.0[h] = _mm256_and_ps(keep, acc.0[h]);
+                acc.1[h] = _mm256_and_si256(_mm256_castps_si256(keep), acc.1[h]);
+            }
+            acc
         }
     }
 
+    /// The body of index `i` ([`body_index`]; 0..42) on the block at `x`: one jump table.
     #[inline(always)]
-    unsafe fn disp_gr<const GC: u8>(
+    unsafe fn dispatch(
         k: &K,
         f: &Frame,
+        n: &Rendering,
         p: &RowPtr,
         x: usize,
         ys: [F; 2],
-        gr: u8,
-        now: Option<(u8, u8)>,
+        i: u8,
     ) -> Acc {
         unsafe {
-            match gr {
-                B => disp_now::<GC, B>(k, f, p, x, ys, now),
-                A => disp_now::<GC, A>(k, f, p, x, ys, now),
-                _ => disp_now::<GC, T>(k, f, p, x, ys, now),
-            }
-        }
-    }
-
-    #[inline(always)]
-    unsafe fn disp_now<const GC: u8, const GR: u8>(
-        k: &K,
-        f: &Frame,
-        p: &RowPtr,
-        x: usize,
-        ys: [F; 2],
-        now: Option<(u8, u8)>,
-    ) -> Acc {
-        unsafe {
-            match now {
-                None => body::<GC, GR, false, A, A>(k, f, p, x, ys),
-                Some((A, B)) => body::<GC, GR, true, A, B>(k, f, p, x, ys),
-                Some((A, A)) => body::<GC, GR, true, A, A>(k, f, p, x, ys),
-                Some((A, _)) => body::<GC, GR, true, A, T>(k, f, p, x, ys),
-                Some((_, B)) => body::<GC, GR, true, T, B>(k, f, p, x, ys),
-                Some((_, A)) => body::<GC, GR, true, T, A>(k, f, p, x, ys),
-                Some((_, _)) => body::<GC, GR, true, T, T>(k, f, p, x, ys),
+            match i {
+                0 => body::<A, B, false, A, A>(k, f, n, p, x, ys),
+                1 => body::<A, B, true, A, B>(k, f, n, p, x, ys),
+                2 => body::<A, B, true, A, A>(k, f, n, p, x, ys),
+                3 => body::<A, B, true, A, T>(k, f, n, p, x, ys),
+                4 => body::<A, B, true, T, B>(k, f, n, p, x, ys),
+                5 => body::<A, B, true, T, A>(k, f, n, p, x, ys),
+                6 => body::<A, B, true, T, T>(k, f, n, p, x, ys),
+                7 => body::<A, A, false, A, A>(k, f, n, p, x, ys),
+                8 => body::<A, A, true, A, B>(k, f, n, p, x, ys),
+                9 => body::<A, A, true, A, A>(k, f, n, p, x, ys),
+                10 => body::<A, A, true, A, T>(k, f, n, p, x, ys),
+                11 => body::<A, A, true, T, B>(k, f, n, p, x, ys),
+                12 => body::<A, A, true, T, A>(k, f, n, p, x, ys),
+                13 => body::<A, A, true, T, T>(k, f, n, p, x, ys),
+                14 => body::<A, T, false, A, A>(k, f, n, p, x, ys),
+                15 => body::<A, T, true, A, B>(k, f, n, p, x, ys),
+                16 => body::<A, T, true, A, A>(k, f, n, p, x, ys),
+                17 => body::<A, T, true, A, T>(k, f, n, p, x, ys),
+                18 => body::<A, T, true, T, B>(k, f, n, p, x, ys),
+                19 => body::<A, T, true, T, A>(k, f, n, p, x, ys),
+                20 => body::<A, T, true, T, T>(k, f, n, p, x, ys),
+                21 => body::<T, B, false, A, A>(k, f, n, p, x, ys),
+                22 => body::<T, B, true, A, B>(k, f, n, p, x, ys),
+                23 => body::<T, B, true, A, A>(k, f, n, p, x, ys),
+                24 => body::<T, B, true, A, T>(k, f, n, p, x, ys),
+                25 => body::<T, B, true, T, B>(k, f, n, p, x, ys),
+                26 => body::<T, B, true, T, A>(k, f, n, p, x, ys),
+                27 => body::<T, B, true, T, T>(k, f, n, p, x, ys),
+                28 => body::<T, A, false, A, A>(k, f, n, p, x, ys),
+                29 => body::<T, A, true, A, B>(k, f, n, p, x, ys),
+                30 => body::<T, A, true, A, A>(k, f, n, p, x, ys),
+                31 => body::<T, A, true, A, T>(k, f, n, p, x, ys),
+                32 => body::<T, A, true, T, B>(k, f, n, p, x, ys),
+                33 => body::<T, A, true, T, A>(k, f, n, p, x, ys),
+                34 => body::<T, A, true, T, T>(k, f, n, p, x, ys),
+                35 => body::<T, T, false, A, A>(k, f, n, p, x, ys),
+                36 => body::<T, T, true, A, B>(k, f, n, p, x, ys),
+                37 => body::<T, T, true, A, A>(k, f, n, p, x, ys),
+                38 => body::<T, T, true, A, T>(k, f, n, p, x, ys),
+                39 => body::<T, T, true, T, B>(k, f, n, p, x, ys),
+                40 => body::<T, T, true, T, A>(k, f, n, p, x, ys),
+                41 => body::<T, T, true, T, T>(k, f, n, p, x, ys),
+                _ => fallback(f, p, x, ys),
             }
         }
     }
@@ -1334,24 +1476,42 @@ mod avx2 {
     unsafe fn body<const GC: u8, const GR: u8, const NOW: bool, const NC: u8, const NR: u8>(
         k: &K,
         f: &Frame,
+        n: &Rendering,
         p: &RowPtr,
         x: usize,
         ys: [F; 2],
     ) -> Acc {
+        // The two vectors written out (LLVM kept a loop over them, with its counter and the
+        // results through memory: 1.2 instructions per pixel).
+        unsafe {
+            let (k0, c0) = half::<GC, GR, NOW, NC, NR>(k, f, n, p, x, ys[0]);
+            let (k1, c1) = half::<GC, GR, NOW, NC, NR>(k, f, n, p, x + 8, ys[1]);
+            ([k0, k1], [c0, c1])
+        }
+    }
+
+    /// One vector (8 pixels at `off`, Y `y`) of [`body`]: kappa, and -1 per counted lane.
+    #[inline(always)]
+    unsafe fn half<const GC: u8, const GR: u8, const NOW: bool, const NC: u8, const NR: u8>(
+        k: &K,
+        f: &Frame,
+        n: &Rendering,
+        p: &RowPtr,
+        off: usize,
+        y: F,
+    ) -> (F, __m256i) {
         let (gc, gr, nc, nr) = (side_of(GC), side_of(GR), side_of(NC), side_of(NR));
         let g = &f.goal;
-        let mut acc: Acc = unsafe { ([_mm256_setzero_ps(); 2], [_mm256_setzero_si256(); 2]) };
         // SAFETY: as in `row`.
         unsafe {
             let zero = _mm256_setzero_ps();
-            for h in 0..2 {
-                let off = x + 8 * h;
+            {
                 let (l, m, s, r, y) = (
                     _mm256_loadu_ps(p.l.add(off)),
                     _mm256_loadu_ps(p.m.add(off)),
                     _mm256_loadu_ps(p.s.add(off)),
                     _mm256_loadu_ps(p.r.add(off)),
-                    ys[h],
+                    y,
                 );
                 // `block`'s prologue, written out again: as one shared `#[inline(always)]`
                 // helper it cost 1.0 instruction per pixel more in `mesopic bench` (callgrind).
@@ -1366,19 +1526,16 @@ mod avx2 {
                 let ycc = dot3(&f.cones.y, l, m, s);
                 let smc = minus(k, &g.cones, gc, y);
                 let smr = minus(k, &g.rods, gr, r);
-                let (pg, rl) = if GR != B {
-                    let pg = gain(k, g, &c, reff);
-                    let rl = dot_r(&g.kl, &pg, reff);
+                // The gain control once, where some rendering's rods see something.
+                let (pg, rl) = if GR != B || (NOW && NR != B) {
+                    let pg = gain(k, f, &c, reff);
+                    let rl = dot_r(&f.klh, &pg, reff);
                     (pg, rl)
                 } else {
                     ([zero; 3], zero)
                 };
-                let mb = _mm_loadl_epi64(p.mask.add(off) as *const __m128i);
-                let keep = _mm256_castsi256_ps(_mm256_cmpeq_epi32(
-                    _mm256_cvtepu8_epi32(mb),
-                    _mm256_setzero_si256(),
-                ));
-                let lum = _mm256_and_ps(keep, times_add(rl, smr, gr, times(ycc, smc, gc)));
+                // (Saturated lanes are set by `row` afterwards: see `masked`.)
+                let lum = times_add(rl, smr, gr, times(ycc, smc, gc));
                 _mm256_storeu_ps(p.lum.add(off), lum);
                 let valid = _mm256_and_ps(
                     _mm256_cmp_ps::<_CMP_GE_OQ>(lum, k.min_pos),
@@ -1387,41 +1544,34 @@ mod avx2 {
                 let lg = _mm256_mul_ps(log2(k, _mm256_max_ps(lum, k.min_pos)), k.log10_2);
                 let log = _mm256_blendv_ps(k.neg_inf, lg, valid);
                 _mm256_storeu_ps(p.log.add(off), log);
-                let (cm, km) = (&f.cones.m, &g.k);
+                let (cm, km) = (&f.cones.m, &f.kh);
                 for ch in 0..3 {
                     let mut o = times(dot3(&cm[ch], l, m, s), smc, gc);
                     if GR != B {
                         o = times_add(dot_r(&km[ch], &pg, reff), smr, gr, o);
                     }
-                    _mm256_storeu_ps(p.rgb[ch].add(off), _mm256_and_ps(keep, o));
+                    _mm256_storeu_ps(p.rgb[ch].add(off), o);
                 }
                 let visible = _mm256_cmp_ps::<_CMP_GT_OQ>(lum, zero);
-                let counted = _mm256_cmp_ps::<_CMP_GT_OQ>(log, k.neg_inf);
-                let (post, kappa) = match (NOW, &f.now) {
-                    (true, Some(rd)) => {
+                // log > -inf exactly where valid (lg is finite there).
+                let counted = valid;
+                let (post, kappa) = match NOW {
+                    true => {
+                        let rd = n;
                         let smc_t = minus(k, &rd.cones, nc, y);
                         let smr_t = minus(k, &rd.rods, nr, r);
-                        let rl_t = if NR == B {
-                            zero
-                        } else if f.share_gain && GR != B {
-                            rl
-                        } else {
-                            dot_r(&rd.kl, &gain(k, rd, &c, reff), reff)
-                        };
-                        let lum_t = times_add(rl_t, smr_t, nr, times(ycc, smc_t, nc));
+                        let lum_t = times_add(rl, smr_t, nr, times(ycc, smc_t, nc));
                         let num = _mm256_max_ps(lum_t, zero);
                         let inv = rcp(k, _mm256_max_ps(lum, k.min_pos));
                         let post = _mm256_and_ps(visible, _mm256_mul_ps(num, inv));
                         (post, _mm256_and_ps(counted, post))
                     }
-                    _ => (_mm256_and_ps(visible, k.one), _mm256_and_ps(counted, k.one)),
+                    false => (_mm256_and_ps(visible, k.one), _mm256_and_ps(counted, k.one)),
                 };
                 _mm256_storeu_ps(p.post.add(off), post);
-                acc.0[h] = kappa;
-                acc.1[h] = _mm256_castps_si256(counted);
+                (kappa, _mm256_castps_si256(counted))
             }
         }
-        acc
     }
 }
 
@@ -2059,6 +2209,18 @@ unsafe fn finish_rgb8_avx2(
                 }
             }
             let mb = _mm_loadl_epi64(inp.mask.as_ptr().add(x) as *const __m128i);
+            // Most runs of 8 have no saturated pixel: one test of the mask bytes, instead of
+            // the lane masks and three selects (1.1 instructions per pixel).
+            if _mm_testz_si128(mb, mb) != 0 {
+                codes.store(
+                    codes.code(c[0]),
+                    codes.code(c[1]),
+                    codes.code(c[2]),
+                    o.add(3 * x),
+                );
+                x += 8;
+                continue;
+            }
             let white = _mm256_xor_si256(
                 _mm256_cmpeq_epi32(_mm256_cvtepu8_epi32(mb), zi),
                 _mm256_set1_epi32(-1),

@@ -569,7 +569,6 @@ impl Renderer {
             Ok(Rendering {
                 cones: ScaleF32::new(&s.scaling, t.cones)?,
                 rods: ScaleF32::new(&s.scaling, t.rods)?,
-                purkinje: PurkinjeF32::new(&s.purkinje, area)?,
             })
         };
         let goal = rendering(&view.goal)?;
@@ -581,6 +580,7 @@ impl Renderer {
         Ok(Kernel {
             cones: self.display.pixel_matrix(gains),
             rods: self.display.pixel_matrix(self.display.reference_gains()),
+            purkinje: PurkinjeF32::new(&s.purkinje, area)?,
             goal,
             now,
             mode: s.mode,

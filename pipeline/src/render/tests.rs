@@ -425,15 +425,6 @@ fn evening(w: usize, h: usize) -> (Rgbp<f32>, Plane<f32>, Plane<u8>) {
     (lmsr, y, mask)
 }
 
-/// Gives the current rendering of `k` (if any) a pupil `factor` times the goal's: the renderer
-/// always gives both one pupil, so this is how the tests reach the kernels' unshared path.
-fn own_pupil(k: &mut Kernel, params: &PurkinjeParams, factor: f64) {
-    if let Some(n) = k.now.as_mut() {
-        let area = f64::from(n.purkinje.area) * factor;
-        n.purkinje = PurkinjeF32::new(params, area).unwrap();
-    }
-}
-
 /// The benchmark's view: a viewer still dark-adapting toward the goal (both renderings).
 fn adapting_view() -> View {
     View {
@@ -769,6 +760,14 @@ fn vector_kernels_match_the_per_pixel_reference_on_random_inputs() {
         };
         let now = if case % 2 == 0 {
             goal
+        } else if case % 6 == 3 {
+            // A viewer coming into the light (thresholds below the goal's): lanes whose rods
+            // only the current rendering sees, where the kernels compute the shared gain
+            // control for it alone.
+            Thresholds {
+                cones: goal.cones * 10f64.powf(-0.5 - f64::from(rng.unit())),
+                rods: goal.rods * 10f64.powf(-1.0 - f64::from(rng.unit())),
+            }
         } else {
             Thresholds {
                 cones: goal.cones * 10f64.powf(f64::from(rng.unit()) * 2.0 - 0.5),
@@ -787,13 +786,7 @@ fn vector_kernels_match_the_per_pixel_reference_on_random_inputs() {
             ..RenderSettings::default()
         };
         let r = Renderer::new(w, 1, DisplayParams::default(), settings).unwrap();
-        let mut k = r.kernel(&View { now, goal }, d.reference_gains()).unwrap();
-        // The renderer gives both renderings one pupil, so they share the gain control; every
-        // third adapting case gives the current rendering a pupil of its own by hand, so the
-        // kernels' unshared path is checked too.
-        if case % 6 == 3 {
-            own_pupil(&mut k, &purkinje, 10f64.powf(f64::from(rng.unit()) - 0.5));
-        }
+        let k = r.kernel(&View { now, goal }, d.reference_gains()).unwrap();
         let fr = kernel::Frame::new(&k);
         let inp = kernel::RowIn {
             lmsry: [
@@ -902,10 +895,16 @@ fn both_renderings_take_the_pupil_of_the_scene_in_view() {
     let n = k.now.expect("the viewer is adapting");
     let want = Pupil::default().area_mm2(goal.cones, rho) as f32;
     let retina = Pupil::default().area_mm2(now.cones, rho) as f32;
-    assert_eq!(k.goal.purkinje.area, want);
-    assert_eq!(n.purkinje.area, want);
+    assert_eq!(k.purkinje.area, want);
     assert!(want > 2.0 * retina, "{want} mm^2 vs {retina} mm^2");
-    assert!(kernel::Frame::new(&k).shares_gain());
+    // The rod term of the current rendering is the goal's: for a grey the rods see fully in
+    // both renderings (R at 1000x the current rod threshold) and the cones see in neither,
+    // the two luminances, hence kappa, are equal (the same shift, the same tapers of 1).
+    let y = 1e-3f32;
+    let lmsr = [D65[0] * y, D65[1] * y, D65[2] * y, 1000.0 * now.rods as f32];
+    let o = k.pixel(lmsr, 1e-9);
+    assert!((o.kappa - 1.0).abs() < 1e-6 && o.lum > 0.0, "{o:?}");
+    let _ = n;
 }
 
 #[test]
@@ -929,6 +928,13 @@ fn avx2_row_bodies_give_the_block_kernels_bits() {
         };
         let now = match case % 3 {
             0 => goal,
+            // Every fifth case a viewer coming into the light (thresholds below the goal's):
+            // blocks whose rods only the current rendering sees, where the bodies compute
+            // the shared gain control for it alone.
+            _ if case % 5 == 3 => Thresholds {
+                cones: goal.cones * 10f64.powf(-0.5 - f64::from(rng.unit())),
+                rods: goal.rods * 10f64.powf(-1.0 - f64::from(rng.unit())),
+            },
             _ => Thresholds {
                 cones: goal.cones * 10f64.powf(f64::from(rng.unit()) * 2.0 - 0.5),
                 rods: goal.rods * 10f64.powf(f64::from(rng.unit()) * 2.0 - 0.5),
@@ -961,12 +967,7 @@ fn avx2_row_bodies_give_the_block_kernels_bits() {
             ..RenderSettings::default()
         };
         let r = Renderer::new(w, 1, DisplayParams::default(), settings).unwrap();
-        let mut k = r.kernel(&View { now, goal }, d.reference_gains()).unwrap();
-        // The renderer gives both renderings one pupil (a shared gain control); every fifth
-        // case gives the current rendering a pupil of its own by hand, for the unshared bodies.
-        if case % 5 == 3 {
-            own_pupil(&mut k, &PurkinjeParams::default(), 0.3);
-        }
+        let k = r.kernel(&View { now, goal }, d.reference_gains()).unwrap();
         let fr = kernel::Frame::new(&k);
         let inp = kernel::RowIn {
             lmsry: [&p[0], &p[1], &p[2], &p[3], &p[4]],
