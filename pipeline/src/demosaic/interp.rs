@@ -846,13 +846,31 @@ mod x86_fma {
     use super::L;
     use std::arch::x86_64::*;
 
+    /// The first `N` rows as pointers, each checked to hold at least `w` sums. A plain loop
+    /// over the constant `N`: `std::array::from_fn` of the sliced rows was an out-of-line
+    /// call here, about 125 instructions per array and row (0.6 per pixel of the demosaic).
+    #[inline(always)]
+    fn row_ptrs<const N: usize>(rows: &[&[f32]], w: usize) -> [*const f32; N] {
+        assert!(rows.len() >= N);
+        let mut p = [std::ptr::null(); N];
+        for (p, row) in p.iter_mut().zip(rows) {
+            assert!(row.len() >= w);
+            *p = row.as_ptr();
+        }
+        p
+    }
+
     /// The window sum of 8 lanes at `x`: the first row times its weight, then one FMA per
     /// row (exact: whole numbers below 2^24).
     #[inline(always)]
-    unsafe fn window_sum<const N: usize>(rows: &[&[f32]; N], k: &[__m256; N], x: usize) -> __m256 {
+    unsafe fn window_sum<const N: usize>(
+        rows: &[*const f32; N],
+        k: &[__m256; N],
+        x: usize,
+    ) -> __m256 {
         let mut acc = _mm256_setzero_ps();
-        for (i, (row, &k)) in rows.iter().zip(k).enumerate() {
-            let v = _mm256_loadu_ps(row.as_ptr().add(x));
+        for (i, (&row, &k)) in rows.iter().zip(k).enumerate() {
+            let v = _mm256_loadu_ps(row.add(x));
             acc = if i == 0 {
                 _mm256_mul_ps(v, k)
             } else {
@@ -888,7 +906,7 @@ mod x86_fma {
     ) {
         let w = out.len();
         assert!(w >= L && recip.len() >= w && mask.len() >= w && own.len() >= w);
-        let rows: [&[f32]; N] = std::array::from_fn(|i| &rows[i][..w]);
+        let rows: [*const f32; N] = row_ptrs(rows, w);
         let k: [__m256; N] = std::array::from_fn(|i| _mm256_set1_ps(weights[i]));
         let half = _mm256_set1_ps(0.5);
         // `normalise_sum_i32` on 8 lanes at x.
@@ -939,8 +957,8 @@ mod x86_fma {
     ) {
         let w = out.len();
         assert!(w >= L && recip.len() >= w && p.len() >= w);
-        let ra: [&[f32]; N] = std::array::from_fn(|i| &rows_a[i][..w]);
-        let rb: [&[f32]; N] = std::array::from_fn(|i| &rows_b[i][..w]);
+        let ra: [*const f32; N] = row_ptrs(rows_a, w);
+        let rb: [*const f32; N] = row_ptrs(rows_b, w);
         let k: [__m256; N] = std::array::from_fn(|i| _mm256_set1_ps(weights[i]));
         let half = _mm256_set1_ps(0.5);
         let one = _mm256_set1_ps(1.0);
