@@ -37,7 +37,7 @@
 //! has its own AVX2 row kernel, `all_channels`: the four channels and the matrix of 8 pixels in
 //! registers, sums and matrix steps as FMAs. Its L, M, S, R, Y differ from the scalar
 //! reference's by at most `1e-6 sum_i |k_i m_i|` (measured: 0.24 of that), its mask not at all
-//! (`radiance/tests.rs`); 25.4 -> 20.9 instructions per pixel (docs/perf.md).
+//! (`radiance/tests.rs`); 25.4 -> 21.4 instructions per pixel (docs/perf.md).
 //! [`HdrMerger::merge_lmsr`] fuses the merge with the RGBP -> LMSR matrix per chunk, so the
 //! RGBP radiance never goes to memory.
 

@@ -6,7 +6,7 @@
 //! stored to the scratch and read back by a fifth loop for the matrix, a flag array per
 //! channel). Here the merged R, G, B, P of 8 pixels stay in registers, go through the matrix
 //! and out, the four channels' flags are ORed into one word per pixel, and the sums and the
-//! matrix steps are FMAs: 25.4 -> 20.9 instructions per pixel (docs/perf.md; without FMA the
+//! matrix steps are FMAs: 25.4 -> 21.4 instructions per pixel (docs/perf.md; without FMA the
 //! same loop gave 25.1, as the portable loops were already tight).
 //!
 //! Every value takes the operations of [`super::Kernel`] and `color::transform_rows` in the
