@@ -32,14 +32,14 @@
 //! the mask. The same source is compiled for the baseline target ([`Isa::Scalar`], the
 //! reference) and with SSE4.1 / AVX2 enabled, selected by the merger's [`Isa`]; without
 //! `mul_add` they give the same bits. Row bands run in parallel (see `bands`).
+//! [`HdrMerger::merge_lmsr`] fuses the merge with the RGBP -> LMSR matrix per chunk, so the
+//! RGBP radiance never goes to memory.
 //!
 //! The common case of the fused pass (every channel linear, 1-4 exposures, the matrix wanted)
 //! has its own AVX2 row kernel, `all_channels`: the four channels and the matrix of 8 pixels in
 //! registers, sums and matrix steps as FMAs. Its L, M, S, R, Y differ from the scalar
 //! reference's by at most `1e-6 sum_i |k_i m_i|` (measured: 0.24 of that), its mask not at all
 //! (`radiance/tests.rs`); 25.4 -> 21.4 instructions per pixel (docs/perf.md).
-//! [`HdrMerger::merge_lmsr`] fuses the merge with the RGBP -> LMSR matrix per chunk, so the
-//! RGBP radiance never goes to memory.
 
 use crate::cfa::Channel;
 use crate::color::{self, transform_rows, transform_rows_lmsr, Coeffs, ColorTransform};
