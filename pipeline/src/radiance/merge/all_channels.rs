@@ -7,7 +7,8 @@
 //! channel). Here the merged R, G, B, P of 8 pixels stay in registers, go through the matrix
 //! and out, the four channels' flags are ORed into one word per pixel, and the sums and the
 //! matrix steps are FMAs: 25.4 -> 21.4 instructions per pixel (docs/perf.md; without FMA the
-//! same loop gave 25.1, as the portable loops were already tight).
+//! same loop gave 25.1, as the portable loops were already tight). The saturation flags are
+//! worked out only in the blocks where some channel had no usable sample: 21.4 -> 18.0.
 //!
 //! Every value takes the operations of [`super::Kernel`] and `color::transform_rows` in the
 //! same order, `vminps` / `vmaxps` picking the operand the scalar selects do, except that a
@@ -118,11 +119,11 @@ fn row<const N: usize, const Y: bool>(
         for b in 0..blocks {
             let i0 = x0 + b * LANES;
             let mut m = [zero; 4];
-            let mut f = _mm256_setzero_si256();
+            // Per channel, the lanes whose `den` is 0 (no usable sample).
+            let mut dz = [zero; 4];
             for c in 0..4 {
                 let mut num = zero;
                 let mut den = zero;
-                let mut zsum = zero;
                 for e in 0..N {
                     let row = rows[c][e];
                     debug_assert!(i0 + LANES <= row.len());
@@ -134,22 +135,16 @@ fn row<const N: usize, const Y: bool>(
                     // The first sample starts the sums, as in `Kernel::fused` (no `0 + x`); the
                     // others add theirs with one rounding (FMA).
                     if e == 0 {
-                        (num, den, zsum) = (_mm256_mul_ps(z, w), _mm256_mul_ps(w, te_v[e]), z);
+                        (num, den) = (_mm256_mul_ps(z, w), _mm256_mul_ps(w, te_v[e]));
                     } else {
                         num = _mm256_fmadd_ps(z, w, num);
                         den = _mm256_fmadd_ps(w, te_v[e], den);
-                        zsum = _mm256_add_ps(zsum, z);
                     }
                 }
                 // `Kernel::finish`: `max(den, te_min)` picks `den` where `den > te_min`, as the
-                // scalar select does; flagged where `den == 0` and some DN was not 0.
+                // scalar select does.
                 m[c] = _mm256_div_ps(num, _mm256_max_ps(den, te_min));
-                let flagged = _mm256_and_ps(
-                    _mm256_cmp_ps::<_CMP_EQ_OQ>(den, zero),
-                    _mm256_cmp_ps::<_CMP_GT_OQ>(zsum, zero),
-                );
-                let bit = _mm256_set1_epi32(1 << c);
-                f = _mm256_or_si256(f, _mm256_and_si256(_mm256_castps_si256(flagged), bit));
+                dz[c] = _mm256_cmp_ps::<_CMP_EQ_OQ>(den, zero);
             }
             let outs: [&mut [f32]; 5] = [&mut *o0, &mut *o1, &mut *o2, &mut *o3, &mut *lum];
             for (e, o) in outs.into_iter().enumerate().take(if Y { 5 } else { 4 }) {
@@ -168,9 +163,36 @@ fn row<const N: usize, const Y: bool>(
                 // SAFETY: every output row has `w` values, as above.
                 unsafe { _mm256_storeu_ps(o.as_mut_ptr().add(i0), v) };
             }
+            // `Kernel::finish`'s flag: `den == 0` and some DN not 0 (`zsum > 0`). A lane with
+            // `den == 0` in any channel is rare in a lit scene (every sample black or
+            // saturated), so the DNs are looked at again only in the blocks that have one,
+            // instead of a `zsum` add per sample and two compares per channel in every block
+            // (21.4 -> 18.0 instructions per pixel, docs/perf.md). A block with a black
+            // channel (every DN 0) pays about what every block paid before.
+            let none = _mm256_or_ps(_mm256_or_ps(dz[0], dz[1]), _mm256_or_ps(dz[2], dz[3]));
+            let f = if _mm256_movemask_ps(none) == 0 {
+                _mm256_setzero_si256()
+            } else {
+                let mut f = _mm256_setzero_si256();
+                for (c, (dz, rc)) in dz.iter().zip(&rows).enumerate() {
+                    // The lanes with a non-zero DN: `zsum > 0` (the DNs are integers >= 0, so
+                    // their sum is positive exactly when one is, clamped to `max_dn` or not).
+                    let mut zor = _mm_setzero_si128();
+                    for row in rc {
+                        // SAFETY: as the loads above.
+                        let raw = unsafe { _mm_loadu_si128(row.as_ptr().add(i0).cast()) };
+                        zor = _mm_or_si128(zor, raw);
+                    }
+                    let black = _mm256_cvtepi16_epi32(_mm_cmpeq_epi16(zor, _mm_setzero_si128()));
+                    let flagged = _mm256_andnot_si256(black, _mm256_castps_si256(*dz));
+                    let bit = _mm256_set1_epi32(1 << c);
+                    f = _mm256_or_si256(f, _mm256_and_si256(flagged, bit));
+                }
+                any = _mm256_or_si256(any, f);
+                f
+            };
             // SAFETY: `flags` has `n` words and `i0 - x0 + LANES <= n`.
             unsafe { _mm256_storeu_si256(flags.as_mut_ptr().add(i0 - x0).cast(), f) };
-            any = _mm256_or_si256(any, f);
         }
         let mut any = _mm256_testz_si256(any, any) == 0;
         // The last pixels of a row (widths are multiples of 4, blocks 8): the scalar kernel.
