@@ -30,6 +30,7 @@ use crate::model::goal_stats::CountBand;
 use crate::radiance::bands;
 use crate::radiance::merge::{MergeRows, MergeScratch};
 use crate::render::{RenderRows, RowBand, ToneStats};
+use std::time::Instant;
 
 /// One band's row buffers: the merged L, M, S, R of one row and its saturation mask.
 #[derive(Debug)]
@@ -57,6 +58,9 @@ pub(crate) struct Totals {
     pub(crate) kappa_sum: f64,
     /// The tone samples' statistics, for the analysis of the next frame.
     pub(crate) stats: ToneStats,
+    /// Nanoseconds the threads spent in the merge, count and render rows, summed over the
+    /// bands (0 unless the pass was timed).
+    pub(crate) part_ns: [u64; 3],
 }
 
 /// One band of the pass.
@@ -67,6 +71,20 @@ struct Job<'a, 'b> {
     render: RowBand<'b>,
     out: &'a mut [u8],
     saturated: usize,
+    /// Nanoseconds in the merge, count and render rows (when timed).
+    part_ns: [u64; 3],
+}
+
+/// Adds the time since `*t` to `acc` and restarts `*t` (nothing when the pass is not timed).
+/// Why per row: the three parts interleave row by row; a clock read is about 25 ns (the TSC
+/// through the vDSO), so three a row cost 0.1 ns per pixel of a 1320-pixel row.
+#[inline(always)]
+fn lap(t: &mut Option<Instant>, acc: &mut u64) {
+    if let Some(t0) = t {
+        let now = Instant::now();
+        *acc += now.duration_since(*t0).as_nanos() as u64;
+        *t0 = now;
+    }
 }
 
 impl FusedRows {
@@ -85,7 +103,8 @@ impl FusedRows {
     }
 
     /// Runs the pass over a `height`-row frame in bands of `rows_per_band` rows (`counts` and
-    /// `parts` lent for the same bands), writing interleaved RGB8 into `out`.
+    /// `parts` lent for the same bands), writing interleaved RGB8 into `out`; `timed`: also
+    /// time the three parts of each row ([`Totals::part_ns`]).
     // Not inlined: once per frame, and `tools/bench/callgrind.sh` reports the pass by it.
     #[inline(never)]
     #[allow(clippy::too_many_arguments)]
@@ -99,6 +118,7 @@ impl FusedRows {
         height: usize,
         rows_per_band: usize,
         threads: usize,
+        timed: bool,
         out: &mut [u8],
     ) -> Totals {
         let w = self.width;
@@ -120,10 +140,12 @@ impl FusedRows {
                 render,
                 out,
                 saturated: 0,
+                part_ns: [0; 3],
             });
         }
         bands::run(&mut jobs, threads, |job| {
             let y0 = job.rows.start;
+            let mut clock = timed.then(Instant::now);
             for yy in job.rows.clone() {
                 let RowBuf {
                     lmsr,
@@ -133,9 +155,12 @@ impl FusedRows {
                 let [l, m, s, r] = lmsr;
                 let out = [&mut l[..], &mut m[..], &mut s[..], &mut r[..]];
                 job.saturated += merge.row(yy, out, mask, scratch);
+                lap(&mut clock, &mut job.part_ns[0]);
                 job.count.row(yy, l, m, weights, r, mask);
+                lap(&mut clock, &mut job.part_ns[1]);
                 let o = (yy - y0) * 3 * w..(yy - y0 + 1) * 3 * w;
                 render.row(&mut job.render, yy, [l, m, s, r], mask, &mut job.out[o]);
+                lap(&mut clock, &mut job.part_ns[2]);
             }
         });
         let mut t = Totals::default();
@@ -144,6 +169,9 @@ impl FusedRows {
             t.visible += j.render.acc.visible;
             t.kappa_sum += j.render.acc.kappa_sum;
             t.stats.merge(&j.render.stats);
+            for (a, b) in t.part_ns.iter_mut().zip(j.part_ns) {
+                *a += b;
+            }
         }
         t
     }

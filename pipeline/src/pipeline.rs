@@ -123,6 +123,20 @@ pub struct StageTimings {
     /// After a fused pass: the goal from its counts and the tone mapper's analysis of its
     /// samples, both for the next frame.
     pub analysis_us: f64,
+    /// The fused pass's three parts: the time its threads spent in the merge rows (merge and
+    /// RGBP -> LMSR), the goal count rows and the render rows, summed over the threads and
+    /// divided by the thread count (each part's share of the pass's wall time when the
+    /// threads are busy; the parts interleave row by row, so no clock sees them apart). 0 on
+    /// two-pass frames.
+    pub fused_parts_us: FusedParts,
+}
+
+/// The parts of a fused pass, microseconds (see [`StageTimings::fused_parts_us`]).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct FusedParts {
+    pub merge_us: f64,
+    pub count_us: f64,
+    pub render_us: f64,
 }
 
 /// What one frame did: small and `Copy`, for the tools' reports.
@@ -504,9 +518,16 @@ impl Pipeline {
             self.height,
             rows,
             self.settings.threads,
+            timed,
             out,
         );
         let fused_us = us(t);
+        let share = |ns: u64| ns as f64 * 1e-3 / self.settings.threads as f64;
+        let fused_parts_us = FusedParts {
+            merge_us: share(totals.part_ns[0]),
+            count_us: share(totals.part_ns[1]),
+            render_us: share(totals.part_ns[2]),
+        };
 
         let t = timed.then(Instant::now);
         self.counter.finish(&mut self.cones, &mut self.rods)?;
@@ -534,6 +555,7 @@ impl Pipeline {
                 adapt_us,
                 fused_us,
                 analysis_us,
+                fused_parts_us,
                 ..StageTimings::default()
             },
         })

@@ -136,6 +136,21 @@ fn on_one_thread_the_stages_add_up_to_the_frame() {
     );
     // (Medians are not compared: with a few frames on a loaded machine the total's median
     // frame and each stage's median frame differ; means add exactly.)
+
+    // The fused pass's parts are timed inside it, row by row: on one thread they add up to
+    // the pass less its set-up (the jobs, the per-band state), and each takes some time.
+    let fused = num(&v["stages"]["fused"], "mean_ms");
+    let parts = &v["fused_parts"];
+    let mut sum = 0.0;
+    for name in ["merge_rows", "count_rows", "render_rows"] {
+        let p = num(&parts[name], "mean_ms");
+        assert!(p > 0.0, "{name}: {parts}");
+        sum += p;
+    }
+    assert!(
+        sum <= fused * 1.001 && sum >= 0.8 * fused,
+        "parts {sum} ms, fused pass {fused} ms: {parts}"
+    );
 }
 
 #[test]
@@ -215,8 +230,12 @@ fn the_table_names_every_stage() {
         assert!(row(&two, name), "no {name} row: {two}");
     }
     assert!(!row(&two, "fused"), "{two}");
+    assert!(!row(&two, "render_rows"), "{two}");
     let out = table(&[]);
-    for name in FUSED.iter().chain(&["total"]) {
+    for name in FUSED
+        .iter()
+        .chain(&["merge_rows", "count_rows", "render_rows", "total"])
+    {
         assert!(row(&out, name), "no {name} row: {out}");
     }
     for name in ["merge_lmsr", "statistics", "render"] {

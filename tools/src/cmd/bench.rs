@@ -71,6 +71,11 @@ const STAGES: [&str; NS] = [
     "analysis",
 ];
 
+/// The fused pass's parts, as the table's indented rows and the JSON `fused_parts` keys: each
+/// the time the pass's threads spent in it per frame, divided by the thread count
+/// (`StageTimings::fused_parts_us`).
+const PARTS: [&str; 3] = ["merge_rows", "count_rows", "render_rows"];
+
 /// Arguments of `mesopic bench`.
 #[derive(Debug, Clone, Args)]
 #[command(after_help = "Examples:\n  mesopic bench\n  \
@@ -82,8 +87,10 @@ const STAGES: [&str; NS] = [
     histograms), adaptation (the viewer's step), render (both renderings, tone mapping, kappa, \
     RGB8); by default every frame after the first runs merge, statistics and render as one \
     row pass, fused (the goal and the tone mapping analysis from the previous frame), then \
-    analysis (the goal and the tone mapper's analysis for the next frame); --two-pass times \
-    the stages one by one.")]
+    analysis (the goal and the tone mapper's analysis for the next frame). The fused pass's \
+    indented parts (merge_rows, count_rows, render_rows; JSON fused_parts) are the time its \
+    threads spent in each per frame, divided by the thread count. --two-pass times the stages \
+    one by one.")]
 pub struct BenchArgs {
     /// Frame size in photosites (multiples of 4).
     #[arg(long, default_value = "1320x736", value_name = "WxH")]
@@ -138,6 +145,8 @@ struct Frames {
 struct RunResult {
     /// Microseconds per timed frame, per stage (in [`STAGES`] order).
     stages: [Vec<f64>; NS],
+    /// Microseconds per timed frame in the fused pass's parts (in [`PARTS`] order).
+    parts: [Vec<f64>; 3],
     /// Microseconds per timed frame around `Pipeline::process`.
     total: Vec<f64>,
     /// Per frame, the total minus the stages: argument checks and, with a pool, the
@@ -406,6 +415,7 @@ fn run_once(
     p.install(|p| -> Result<RunResult, CmdError> {
         let mut out = vec![0u8; 3 * w * h];
         let mut stages: [Vec<f64>; NS] = std::array::from_fn(|_| Vec::with_capacity(spec.frames));
+        let mut parts: [Vec<f64>; 3] = std::array::from_fn(|_| Vec::with_capacity(spec.frames));
         let mut total = Vec::with_capacity(spec.frames);
         let mut main_cpu = Vec::with_capacity(spec.frames);
         let mut unattributed = Vec::with_capacity(spec.frames);
@@ -454,6 +464,13 @@ fn run_once(
             ]) {
                 s.push(v);
             }
+            let fp = t.fused_parts_us;
+            for (s, v) in parts
+                .iter_mut()
+                .zip([fp.merge_us, fp.count_us, fp.render_us])
+            {
+                s.push(v);
+            }
             total.push(us);
             unattributed.push(
                 us - (t.demosaic_us
@@ -475,6 +492,7 @@ fn run_once(
             .map(|(a, b)| b.saturating_sub(a));
         Ok(RunResult {
             stages,
+            parts,
             total,
             unattributed,
             loop_s,
@@ -501,6 +519,18 @@ fn stages_json(s: &[Summary; NS]) -> Value {
     let mut m = Map::new();
     for (name, v) in STAGES.iter().zip(s) {
         m.insert(name.to_string(), v.json());
+    }
+    Value::Object(m)
+}
+
+/// The fused parts' JSON object (`null` when no timed frame ran the fused pass).
+fn fused_parts_json(r: &RunResult) -> Value {
+    if r.parts.iter().flatten().all(|&v| v == 0.0) {
+        return Value::Null;
+    }
+    let mut m = Map::new();
+    for (name, v) in PARTS.iter().zip(&r.parts) {
+        m.insert(name.to_string(), Summary::of(v).json());
     }
     Value::Object(m)
 }
@@ -615,6 +645,7 @@ pub fn run(args: &BenchArgs) -> Result<(), CmdError> {
             "frames": args.frames,
             "warm_up": args.warm_up,
             "stages": stages_json(&st),
+            "fused_parts": fused_parts_json(&main),
             "total": tot.json(),
             "unattributed": un.json(),
             "fps": fps,
@@ -688,6 +719,11 @@ pub fn run(args: &BenchArgs) -> Result<(), CmdError> {
             &st[i],
             speedups.as_ref().map(|(sst, _, per, _)| (&sst[i], per[i])),
         );
+        if *name == "fused" {
+            for (part, v) in PARTS.iter().zip(&main.parts) {
+                row(&format!(" {part}"), &Summary::of(v), None);
+            }
+        }
     }
     row("(other)", &un, None);
     row(
