@@ -416,17 +416,29 @@ fn count_row(
         // pair of samples were half of this loop's instructions.
         unsafe { *h.get_unchecked_mut(i as usize) += 1 };
     };
-    let (pc, pr) = (ic.chunks_exact(2), ir.chunks_exact(2));
-    let (tc, tr) = (pc.remainder(), pr.remainder());
-    for (c, r) in pc.zip(pr) {
+    // Four samples of each class an iteration: the loop's own three instructions were a
+    // quarter of the loop at two (docs/perf.md).
+    let (qc, qr) = (ic.chunks_exact(4), ir.chunks_exact(4));
+    let (tc, tr) = (qc.remainder(), qr.remainder());
+    for (c, r) in qc.zip(qr) {
         bump(c0, c[0]);
         bump(c1, c[1]);
         bump(r0, r[0]);
         bump(r1, r[1]);
+        bump(c0, c[2]);
+        bump(c1, c[3]);
+        bump(r0, r[2]);
+        bump(r1, r[3]);
     }
-    if let (Some(&c), Some(&r)) = (tc.first(), tr.first()) {
-        bump(c0, c);
-        bump(r0, r);
+    // The last 0-3 samples, even ones into the first copy, odd ones into the second.
+    for (k, (&c, &r)) in tc.iter().zip(tr).enumerate() {
+        if k % 2 == 0 {
+            bump(c0, c);
+            bump(r0, r);
+        } else {
+            bump(c1, c);
+            bump(r1, r);
+        }
     }
 }
 
@@ -621,12 +633,15 @@ mod tests {
 
     #[test]
     fn every_isa_and_thread_count_gives_the_reference_bins() {
-        // Widths that leave short runs and odd columns; heights that leave short bands.
+        // Widths that leave short runs, odd columns and 0-3 samples after the increment loop's
+        // fours; heights that leave short bands.
         for (w, h, seed) in [
             (300usize, 37usize, 1u64),
             (128, 64, 2),
             (7, 5, 3),
             (1, 1, 4),
+            // 7 samples a row: the increments' last 3 after the loop of 4.
+            (13, 9, 5),
         ] {
             let (y, r, m) = frame(w, h, seed);
             let (rc, rr) = reference(&y, &r, &m);
