@@ -109,6 +109,11 @@ pub struct InterpScratch {
     hsum_p: Vec<f32>,
     /// Whether each ring row holds any site of the class.
     live: Vec<bool>,
+    /// The source row whose sums each ring row holds (`usize::MAX`: none).
+    held: Vec<usize>,
+    /// Whether a call goes on from the rows the last one left in the ring (see
+    /// [`InterpScratch::resuming`]); otherwise every call starts from an empty ring.
+    keep: bool,
 }
 
 impl InterpScratch {
@@ -120,7 +125,25 @@ impl InterpScratch {
             hsum: vec![0.0; ring * width],
             hsum_p: vec![0.0; ring * width],
             live: vec![false; ring],
+            held: vec![usize::MAX; ring],
+            keep: false,
         }
+    }
+
+    /// Scratch of one class whose calls go on from the ring the last call left: for bands of
+    /// one plane in order, where a band's first rows' sums are the last band's final ones (so
+    /// they are not summed again). The caller must [`forget`](Self::forget) the ring whenever
+    /// the sources, the class or the kernel change (each frame).
+    pub fn resuming(width: usize, max_reach: usize) -> Self {
+        InterpScratch {
+            keep: true,
+            ..InterpScratch::new(width, max_reach)
+        }
+    }
+
+    /// Empties the ring.
+    pub fn forget(&mut self) {
+        self.held.fill(usize::MAX);
     }
 }
 
@@ -529,18 +552,21 @@ mod x86 {
             kd
         };
         let kd = taps(0);
+        let last = n - L;
         let mut x = 0;
-        // In bounds: x + d + L <= n + 2R = w for every tap d, and R + x + L <= w.
-        while x + L <= n {
+        // In bounds: x + d + L <= n + 2R = w for every tap d, and R + x + L <= w. The bound as
+        // `x < last`, not `x + L <= n`: one counter, two instructions fewer per block.
+        while x < last {
             block::<R>(src.as_ptr().add(x), &kd, out.as_mut_ptr().add(R + x));
             x += L;
         }
-        // The last partial block as one whole block ending at n (rewriting a few outputs with
-        // the same values) instead of a scalar tail.
-        if x < n {
-            let x = n - L;
-            block::<R>(src.as_ptr().add(x), &taps(x), out.as_mut_ptr().add(R + x));
-        }
+        // The last block ends at n (rewriting a few outputs with the same values) instead of
+        // a scalar tail.
+        block::<R>(
+            src.as_ptr().add(last),
+            &taps(last),
+            out.as_mut_ptr().add(R + last),
+        );
         n
     }
 }
@@ -621,11 +647,27 @@ fn drive_rows(
         return;
     }
     let narrow = narrow_sums(r, max);
+    assert!(scratch.hsum.len() >= ring * w && scratch.hsum_p.len() >= ring * w);
+    // The tent weights of the window's rows, once (at most MAX_WINDOW: `fast` holds).
+    let mut weights_all = [0f32; MAX_WINDOW];
+    for (i, k) in weights_all.iter_mut().enumerate().take(2 * r + 1) {
+        *k = tent.weight(i as isize - r as isize) as f32;
+    }
+    let weights = &weights_all[..2 * r + 1];
     // The next source row whose horizontal sums go into the ring.
     let mut next = rows.start.saturating_sub(r);
+    if !scratch.keep {
+        scratch.forget();
+    }
     for y in rows.clone() {
         while next <= (y + r).min(h - 1) {
             let slot = next % ring;
+            // Already there from the last call (a resuming scratch only).
+            if scratch.held[slot] == next {
+                next += 1;
+                continue;
+            }
+            scratch.held[slot] = next;
             let live = table.row_has_sites(c, next);
             scratch.live[slot] = live;
             if live {
@@ -651,12 +693,30 @@ fn drive_rows(
             weights: [0.0; MAX_WINDOW],
             live: 0,
         };
-        for i in 0..=2 * r {
-            let slot = (y + i).saturating_sub(r).min(h - 1) % ring;
+        // Inside the image the window's rows are `y - r..=y + r`, in consecutive ring slots
+        // from `(y - r) % ring`, counted up without a division per row; near the top and
+        // bottom the rows are clamped into the image.
+        let inside = y >= r && y + r < h;
+        let mut next_slot = if inside { (y - r) % ring } else { 0 };
+        for (i, &k) in weights.iter().enumerate() {
+            let slot = if inside {
+                let s = next_slot;
+                next_slot = if s + 1 == ring { 0 } else { s + 1 };
+                s
+            } else {
+                (y + i).saturating_sub(r).min(h - 1) % ring
+            };
             if scratch.live[slot] {
-                win.rows[0][win.live] = &scratch.hsum[slot * w..(slot + 1) * w];
-                win.rows[1][win.live] = &scratch.hsum_p[slot * w..(slot + 1) * w];
-                win.weights[win.live] = tent.weight(i as isize - r as isize) as f32;
+                let rows = slot * w..(slot + 1) * w;
+                // SAFETY: `slot < ring` and both rings hold `ring * w` sums (`InterpScratch`
+                // sizes them for `ring` rows of this width: checked before the row loop).
+                let (a, b) = unsafe {
+                    let (a, b) = (&scratch.hsum, &scratch.hsum_p);
+                    (a.get_unchecked(rows.clone()), b.get_unchecked(rows))
+                };
+                win.rows[0][win.live] = a;
+                win.rows[1][win.live] = b;
+                win.weights[win.live] = k;
                 win.live += 1;
             }
         }
@@ -927,14 +987,16 @@ mod x86_fma {
             };
             _mm256_storeu_si256(op.add(x) as *mut __m256i, q);
         };
+        // Whole blocks before the last, then the last one ending at the end (overlapping the
+        // one before unless the length is a multiple of L). The bound as `x < last`, not
+        // `x + L <= len`: LLVM then keeps one counter, two instructions fewer per block.
+        let last = w - L;
         let mut x = 0;
-        while x + L <= w {
+        while x < last {
             block(x);
             x += L;
         }
-        if x < w {
-            block(w - L);
-        }
+        block(last);
     }
 
     /// [`super::restore_body`] for rows of at least L pixels, in blocks of L (the last one
@@ -961,7 +1023,6 @@ mod x86_fma {
         let rb: [*const f32; N] = row_ptrs(rows_b, w);
         let k: [__m256; N] = std::array::from_fn(|i| _mm256_set1_ps(weights[i]));
         let half = _mm256_set1_ps(0.5);
-        let one = _mm256_set1_ps(1.0);
         let maxf = _mm256_set1_ps(max as f32);
         let floorf = _mm256_set1_ps(floor.max(1) as f32);
         // `normalise_whole`: multiply, add (two roundings, never fused), truncate.
@@ -976,10 +1037,12 @@ mod x86_fma {
             let pcl = whole(window_sum(&rb, &k, x), rc);
             let ph = _mm_loadu_si128(p.as_ptr().add(x) as *const __m128i);
             let ph = _mm256_cvtepi32_ps(_mm256_cvtepu16_epi32(ph));
-            // `max_ps(a, b)` is `a > b ? a : b` and `min_ps(a, b)` is `a < b ? a : b`: the
-            // reference's plain compares.
-            let d = _mm256_max_ps(pcl, one);
-            let v = _mm256_add_ps(_mm256_div_ps(_mm256_mul_ps(ph, cl), d), half);
+            // The reference divides by `max(pcl, 1)`; `pcl` is a whole number, so that is
+            // `pcl` itself except at `pcl == 0`, which is below the floor (at least 1): there
+            // the blend below keeps `cl`, whatever the divide by zero gave (inf or NaN, and
+            // `min_ps(NaN, maxf)` is `maxf`, a finite lane). `min_ps(a, b)` is `a < b ? a : b`:
+            // the reference's plain compare.
+            let v = _mm256_add_ps(_mm256_div_ps(_mm256_mul_ps(ph, cl), pcl), half);
             let v = _mm256_min_ps(v, maxf);
             let dark = _mm256_cmp_ps::<_CMP_LT_OQ>(pcl, floorf);
             _mm256_cvttps_epi32(_mm256_blendv_ps(v, cl, dark))
@@ -989,14 +1052,16 @@ mod x86_fma {
             let q = pack_u16(lanes(x), lanes(x + L / 2));
             _mm256_storeu_si256(op.add(x) as *mut __m256i, q);
         };
+        // Whole blocks before the last, then the last one ending at the end (overlapping the
+        // one before unless the length is a multiple of L). The bound as `x < last`, not
+        // `x + L <= len`: LLVM then keeps one counter, two instructions fewer per block.
+        let last = w - L;
         let mut x = 0;
-        while x + L <= w {
+        while x < last {
             block(x);
             x += L;
         }
-        if x < w {
-            block(w - L);
-        }
+        block(last);
     }
 }
 

@@ -17,8 +17,9 @@
 //! `threads == 1`; see [`DemosaicConfig::threads`]).
 //!
 //! On one thread the default method runs band by band (filter, P_high, then the three colour
-//! restores of 64 rows), so the intermediate planes are read back from cache; with more threads
-//! each stage runs over all bands in parallel before the next.
+//! restores of 64 rows), so the intermediate planes are read back from cache, and each kernel's
+//! ring of rows goes on from where the band above left it (no halo rows computed twice); with
+//! more threads each stage runs over all bands in parallel before the next.
 
 mod impulse;
 mod interp;
@@ -33,7 +34,7 @@ use crate::error::PipelineError;
 use crate::frame::MosaicView;
 use crate::isa::Isa;
 use crate::planes::{Plane, Rgbp};
-use impulse::{impulse_rows, ImpulseRows};
+use impulse::{impulse_rows, ImpulseRows, ImpulseScratch};
 use interp::{normconv_rows, restore_rows, ClassRows, InterpScratch};
 use layout::Layout;
 use median::{median7_rows, Median7Scratch};
@@ -121,6 +122,7 @@ struct Band {
     rows: Range<usize>,
     interp: InterpScratch,
     median: Median7Scratch,
+    impulse: ImpulseScratch,
     p_c_low: Vec<u16>,
 }
 
@@ -143,6 +145,12 @@ pub struct Demosaicer {
     /// Interpolated planes before the median (only with [`Denoise::Median7`]).
     pre_median: Option<Rgbp<u16>>,
     bands: Vec<Band>,
+    /// On one thread, the fused method's scratch of each class (by channel index) for all
+    /// bands: each goes on from the horizontal sums the band above left in its ring.
+    serial: Vec<InterpScratch>,
+    /// On one thread, the impulse filter's scratch for all bands (it goes on from the rows
+    /// the band above left in its ring).
+    serial_impulse: ImpulseScratch,
     pool: Option<rayon::ThreadPool>,
 }
 
@@ -201,6 +209,7 @@ impl Demosaicer {
         }
         let threads = config.threads.max(1);
         let layout = Layout::new(cfa)?;
+        let impulse = ImpulseRows::new(&layout, width);
         // Bands on one thread too for the fused method (`run` makes each band's filtered
         // mosaic and P_high just ahead of its colour passes, which read them from cache). The
         // staged methods keep one band on one thread: bands there would only add halo rows
@@ -211,15 +220,35 @@ impl Demosaicer {
         } else {
             BAND_ROWS.min(height)
         };
+        // On one thread the fused method runs every band with the `serial` scratch below, so
+        // the bands' own interpolation and impulse scratch stay empty.
+        let serial_fused = threads == 1 && fused;
+        let band_width = if serial_fused { 0 } else { width };
         let bands = (0..height)
             .step_by(band_rows)
             .map(|y0| Band {
                 rows: y0..(y0 + band_rows).min(height),
-                interp: InterpScratch::new(width, layout.max_reach()),
+                interp: InterpScratch::new(band_width, layout.max_reach()),
                 median: Median7Scratch::new(width),
+                impulse: if serial_fused {
+                    ImpulseScratch::unused()
+                } else {
+                    ImpulseScratch::new(&impulse)
+                },
                 p_c_low: vec![0; band_rows * width],
             })
             .collect();
+        let serial = if serial_fused {
+            let resuming = |_| InterpScratch::resuming(width, layout.max_reach());
+            (0..Channel::ALL.len()).map(resuming).collect()
+        } else {
+            Vec::new()
+        };
+        let serial_impulse = if serial_fused {
+            ImpulseScratch::resuming(&impulse)
+        } else {
+            ImpulseScratch::unused()
+        };
         let pool = if threads > 1 && own_pool {
             Some(
                 rayon::ThreadPoolBuilder::new()
@@ -236,11 +265,13 @@ impl Demosaicer {
             height,
             config: DemosaicConfig { threads, ..config },
             phases: ClassRows::new(&layout, width, height),
-            impulse: ImpulseRows::new(&layout, width),
+            impulse,
             layout,
             raw: Plane::new(width, height),
             pre_median: (config.denoise == Denoise::Median7).then(|| Rgbp::new(width, height)),
             bands,
+            serial,
+            serial_impulse,
             pool,
         })
     }
@@ -302,6 +333,8 @@ impl Demosaicer {
             raw,
             pre_median,
             bands,
+            serial,
+            serial_impulse,
             ..
         } = self;
         let (w, cfg) = (*w, *config);
@@ -321,16 +354,22 @@ impl Demosaicer {
             let reach = layout.max_reach();
             let (mut raw_done, mut p_done) = (0, 0);
             let [r, g, b, p] = &mut out.planes;
+            // A new frame: the rings' sums are of the last one.
+            serial.iter_mut().for_each(InterpScratch::forget);
+            serial_impulse.forget();
             for band in bands.iter_mut() {
                 let p_end = (band.rows.end + reach).min(h);
                 let raw_end = (p_end + reach).min(h);
                 let raw_rows = &mut raw.data_mut()[raw_done * w..raw_end * w];
                 let span = raw_done..raw_end;
-                impulse_rows(cfg.isa, mosaic, layout, impulse, filter, span, raw_rows);
+                let scratch = &mut *serial_impulse;
+                impulse_rows(
+                    cfg.isa, mosaic, layout, impulse, filter, span, raw_rows, scratch,
+                );
                 raw_done = raw_end;
                 let raw: &Plane<u16> = raw;
                 let p_rows = &mut p.data_mut()[p_done * w..p_end * w];
-                let (span, scratch) = (p_done..p_end, &mut band.interp);
+                let (span, scratch) = (p_done..p_end, &mut serial[Channel::P.index()]);
                 normconv_rows(
                     cfg.isa,
                     layout,
@@ -353,7 +392,7 @@ impl Demosaicer {
                 ] {
                     let rows = &mut plane.data_mut()[y0..y1];
                     let (span, floor) = (band.rows.clone(), cfg.ratio_floor);
-                    let scratch = &mut band.interp;
+                    let scratch = &mut serial[c.index()];
                     restore_rows(
                         cfg.isa, layout, phases, c, raw, p, span, floor, max, rows, scratch,
                     );
@@ -372,6 +411,7 @@ impl Demosaicer {
                 filter,
                 band.rows.clone(),
                 rows,
+                &mut band.impulse,
             )
         });
 

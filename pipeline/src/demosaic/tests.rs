@@ -414,3 +414,61 @@ fn instruction_probe_1320x736() {
         d.process(&m, &mut out).unwrap();
     }
 }
+
+/// The impulse filter alone against `impulse_pixel` on every ISA, at the widths where the AVX2
+/// phase kernel's blocks meet its edges differently: 68 (a phase row of 17 tiles, the two
+/// edge blocks overlapping), 72, 132 (an overlapping middle block), 136 and 200, and heights
+/// of one to five tiles (the top and bottom rows lose neighbour rows), with hot and dead
+/// samples in the border columns and rows.
+#[test]
+fn impulse_rows_equal_impulse_pixel_at_every_width_and_height() {
+    use impulse::{impulse_pixel, impulse_rows, ImpulseRows, ImpulseScratch};
+    for name in ["SCF1WGWR", "SCF1WBWG", "SCF1WGWB", "SCF1WRWG", "RGBP"] {
+        let tile = CfaTile::parse(name).unwrap();
+        let layout = layout::Layout::new(tile).unwrap();
+        for (w, h) in [
+            (68, 4),
+            (68, 20),
+            (72, 8),
+            (132, 12),
+            (136, 16),
+            (200, 20),
+            (64, 8),
+        ] {
+            let mut rng = Rng::new((w * 31 + h) as u64);
+            let mut data: Vec<u16> = (0..w * h).map(|_| rng.below(4096)).collect();
+            for (i, v) in data.iter_mut().enumerate() {
+                let (x, y) = (i % w, i / w);
+                let edge = x < 5 || x + 5 >= w || y < 5 || y + 5 >= h;
+                if edge && rng.below(6) == 0 {
+                    *v = if rng.below(2) == 0 { 4095 } else { 0 };
+                }
+            }
+            let m = MosaicView::new(&data, w, h, w, 12, 64, 4000).unwrap();
+            let want: Vec<u16> = (0..w * h)
+                .map(|i| impulse_pixel(&m, &layout, true, i % w, i / w))
+                .collect();
+            let table = ImpulseRows::new(&layout, w);
+            let mut scratch = ImpulseScratch::new(&table);
+            for isa in Isa::all_supported() {
+                // All rows at once, then in two calls (the ring is refilled at each).
+                for split in [h, h / 2] {
+                    let mut got = vec![1u16; w * h];
+                    let (top, bottom) = got.split_at_mut(split * w);
+                    impulse_rows(isa, &m, &layout, &table, true, 0..split, top, &mut scratch);
+                    let rest = split..h;
+                    impulse_rows(isa, &m, &layout, &table, true, rest, bottom, &mut scratch);
+                    if let Some(i) = (0..w * h).find(|&i| got[i] != want[i]) {
+                        panic!(
+                            "{name} {w}x{h} {isa} split {split}: ({}, {}) is {}, reference {}",
+                            i % w,
+                            i / w,
+                            got[i],
+                            want[i]
+                        );
+                    }
+                }
+            }
+        }
+    }
+}
