@@ -21,6 +21,14 @@
 //! Every value below the first cell encodes to 0 (entry 0, a cell with no step). sRGB needs
 //! 13 octaves (codes are 0 below 1.5e-4): 1635 entries, 6.4 KiB, resident in L1 next to the row
 //! being encoded; the vector encoder reads it with one AVX2 gather per 8 values.
+//!
+//! The AVX2 encoder reads a second table of the same cells ([`Encoder::vector_parts`]), whose
+//! entry of cell `c` is `((code + 1) << 24) - thr - (c << shift)` (mod 2^32): added to the
+//! value's bits, it gives `((code + 1) << 24) + low - thr`, whose top byte is the code above
+//! (`code + 1` where `low >= thr`, else `code`), so a code costs the gather and one add (no
+//! masks, compare or shifts), and sits in the byte that the interleaving shuffle picks. Its
+//! index is the cell itself (`bits >> shift`, the table read from `cells_lo` on) after one
+//! clamp of the value to at least the largest f32 below the first cell, which codes 0.
 
 use super::display::Transfer;
 
@@ -43,6 +51,15 @@ pub struct Encoder {
     table: Box<[u32]>,
     shift: u32,
     first: u32,
+    /// The AVX2 encoder's table (module docs): the entries of cells `vec_cell..` with the
+    /// cell's bits subtracted.
+    vec_table: Box<[u32]>,
+    /// The first cell of `vec_table`: the one below the table's (or 0 when the table starts
+    /// at 0).
+    vec_cell: u32,
+    /// The least value the AVX2 encoder indexes: the largest f32 below cell `first` (its code
+    /// is 0, as every value below it; 0 when `first` is 0, where the clamp to [0, 1] does).
+    vec_lo: f32,
     transfer: Transfer,
 }
 
@@ -122,10 +139,30 @@ impl Encoder {
             };
             table.push((c0 << 24) | thr);
         }
+        // Entry `j` of `table` is cell `first + j - 1` (entry 0: every cell below, code 0 and
+        // no step); `vec_table` starts at the cell below the table's, or at cell 0 (entry 1).
+        let (vec_cell, skip, vec_lo) = if first > 0 {
+            (first - 1, 0, f32::from_bits((first << shift) - 1))
+        } else {
+            (0, 1, 0.0)
+        };
+        let vec_table = table
+            .iter()
+            .skip(skip)
+            .zip(vec_cell..)
+            .map(|(&e, c)| {
+                (((e >> 24) + 1) << 24)
+                    .wrapping_sub(e & NO_STEP)
+                    .wrapping_sub(c << shift)
+            })
+            .collect();
         Encoder {
             table: table.into_boxed_slice(),
             shift,
             first,
+            vec_table,
+            vec_cell,
+            vec_lo,
             transfer,
         }
     }
@@ -135,11 +172,19 @@ impl Encoder {
         self.transfer
     }
 
-    /// The table's parts for the vector encoders: the entries, the cell shift and the first
-    /// cell (see the module docs).
-    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+    /// The table's parts: the entries, the cell shift and the first cell (see the module
+    /// docs; the tests read them).
+    #[cfg(test)]
     pub(crate) fn parts(&self) -> (&[u32], u32, u32) {
         (&self.table, self.shift, self.first)
+    }
+
+    /// The AVX2 encoder's parts (module docs): its table, the cell shift, the table's first
+    /// cell and the least value it indexes. For `v` in `[lo, 1]`, `table[(bits(v) >> shift) -
+    /// first]` plus `bits(v)` has [`Encoder::encode`]'s code in its top byte.
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+    pub(crate) fn vector_parts(&self) -> (&[u32], u32, u32, f32) {
+        (&self.vec_table, self.shift, self.vec_cell, self.vec_lo)
     }
 
     /// The table entry index of a linear value (clamped to [0, 1], NaN as 0) and its low
@@ -166,6 +211,16 @@ impl Encoder {
 mod tests {
     use super::*;
 
+    /// The AVX2 encoder's arithmetic on one value (module docs): clamp to `[lo, 1]` (NaN to
+    /// `lo`), one entry of the vector table plus the bits, the top byte.
+    fn vector_code(enc: &Encoder, v: f32) -> u8 {
+        let (table, shift, cell, lo) = enc.vector_parts();
+        let v = if v < 1.0 { v } else { 1.0 };
+        let v = if v > lo { v } else { lo };
+        let bits = v.to_bits();
+        (table[((bits >> shift) - cell) as usize].wrapping_add(bits) >> 24) as u8
+    }
+
     #[test]
     fn table_codes_equal_exact_rounding() {
         for t in [
@@ -184,6 +239,7 @@ mod tests {
             let logs = (0..30_000).map(|i| 10f32.powf(-38.0 + 38.0 * i as f32 / 30_000.0));
             for v in uniform.chain(logs) {
                 assert_eq!(u32::from(enc.encode(v)), exact_code(t, v), "{t:?} {v}");
+                assert_eq!(vector_code(&enc, v), enc.encode(v), "{t:?} {v}");
             }
             let (table, shift, first) = enc.parts();
             for (i, &e) in table.iter().enumerate().skip(1) {
@@ -195,7 +251,22 @@ mod tests {
                 for bits in [b - 1, b, b + 1] {
                     let v = f32::from_bits(bits);
                     assert_eq!(u32::from(enc.encode(v)), exact_code(t, v), "{t:?} {v}");
+                    assert_eq!(vector_code(&enc, v), enc.encode(v), "{t:?} {v}");
                 }
+            }
+            // Both ends of the vector table: the least value it indexes and those around it.
+            let (_, _, _, lo) = enc.vector_parts();
+            let lo_bits = lo.to_bits();
+            for bits in [
+                0,
+                1,
+                lo_bits.saturating_sub(1),
+                lo_bits,
+                lo_bits + 1,
+                0x3f80_0000,
+            ] {
+                let v = f32::from_bits(bits);
+                assert_eq!(vector_code(&enc, v), enc.encode(v), "{t:?} {v}");
             }
             println!("{t:?}: {} entries, shift {shift}", table.len());
         }

@@ -23,7 +23,9 @@
 //! - the final step maps a row into planar linear rows, then encodes them with one table
 //!   gather per 8 values ([`super::encode`]) and a byte shuffle into interleaved RGB; with
 //!   AVX2 both in one loop (`finish_rgb8_avx2`: the codes go from registers to the bytes, the
-//!   in-cube test on the channels' bits as unsigned integers);
+//!   in-cube test on the channels' bits as unsigned integers), through the encoder's vector
+//!   table (`Encoder::vector_parts`: a code is one clamp, one shift, the gather and one add,
+//!   left in its lane's top byte, where one byte shuffle per channel picks it);
 //! - per block of 16 pixels, one test skips work no lane needs: `s-` when every lane is above
 //!   `t1` (1) or at/below `t0` (0), `s+` when no lane reaches `t2`, the Purkinje gain control
 //!   and the rod term when no lane's rods are above `t0`. The skipped lanes get exactly the
@@ -39,14 +41,19 @@
 //!   then a body compiled for those sides runs (const generics: goal cones above / taper,
 //!   rods below / above / taper, the same for the current rendering, or none: 42 bodies), so
 //!   no decision is left inside the lane code; the outputs go straight to the row buffers,
-//!   the counters stay in registers over the row, the helpers' constants are held as
+//!   the counters are per lane over the row, the helpers' constants are held as
 //!   loop-invariant vectors (not re-broadcast at each use), and a row's last partial block
 //!   is a whole block moved back to end at the row's end. Blocks where some `s+` fires run
 //!   `avx2::block`. The sides come from one vector test (`avx2::Decide`: the block's least
 //!   and largest Y and R against seven thresholds, one lane mask, a table to the body's
-//!   index, one jump table); the saturation mask is applied after the body, only on blocks
-//!   that have a saturated pixel (`avx2::masked`). The same bits as `avx2::block`
-//!   (`render/tests.rs` checks it): 57.5 -> 41 -> 28 instructions per pixel.
+//!   index, one jump table). The bodies add to the row's counters themselves; blocks that
+//!   have a saturated pixel, and the row's moved-back last block, take a second copy of the
+//!   bodies out of the loop (`avx2::unclean`: zeroed counters, the saturation mask applied
+//!   after the body by `avx2::masked`, the new lanes' counts returned). The `s-` tapers'
+//!   thresholds are vectors built once per row (`avx2::Taper`); the rod terms take `r_eff
+//!   p_c` (three products a pixel) and add onto the cone terms by multiply-adds. The same
+//!   bits as `avx2::block` (`render/tests.rs` checks it): 57.5 -> 41 -> 28 -> 25
+//!   instructions per pixel.
 
 // Lane loops index several fixed-size arrays by the lane (reads clearer than zips of five
 // iterators, and vectorises the same); comparisons are written negated on purpose where NaN
@@ -749,27 +756,57 @@ mod avx2 {
         }
     }
 
+    /// One `s-` taper's thresholds and weight as vectors: built once per row by [`row`]
+    /// (hidden from constant folding, so the bodies read them as memory operands instead
+    /// of broadcasting them, and the weight's product, in every block).
+    #[derive(Clone, Copy)]
+    struct Taper {
+        t0: F,
+        t1: F,
+        /// `w log2(e)`.
+        wl: F,
+    }
+
+    impl Taper {
+        #[inline(always)]
+        unsafe fn of(s: &ScaleF32) -> Taper {
+            unsafe {
+                Taper {
+                    t0: sp(s.t0),
+                    t1: sp(s.t1),
+                    wl: sp(s.w * std::f32::consts::LOG2_E),
+                }
+            }
+        }
+    }
+
     /// `s-` of one vector of a block on `side` (the generic `minus_block`'s arithmetic).
     #[inline(always)]
     unsafe fn minus(k: &K, s: &ScaleF32, side: Side, x: F) -> F {
+        unsafe { minus_t(k, &Taper::of(s), side, x) }
+    }
+
+    /// [`minus`] with the taper's vectors.
+    #[inline(always)]
+    unsafe fn minus_t(k: &K, s: &Taper, side: Side, x: F) -> F {
         unsafe {
             match side {
                 Side::Below => return _mm256_setzero_ps(),
                 Side::Above => return k.one,
                 Side::Taper => {}
             }
-            let a = _mm256_sub_ps(x, sp(s.t0));
-            let b = _mm256_sub_ps(x, sp(s.t1));
+            let a = _mm256_sub_ps(x, s.t0);
+            let b = _mm256_sub_ps(x, s.t1);
             // z in base 2 (log2(e) z, log2(e) taken into w) against the cap of 40 in base e.
-            let q = _mm256_mul_ps(sp(s.w * std::f32::consts::LOG2_E), _mm256_add_ps(a, b));
+            let q = _mm256_mul_ps(s.wl, _mm256_add_ps(a, b));
             // min returns its second operand on NaN: -MIN_POSITIVE, as the select.
             let d = rcp(k, _mm256_min_ps(_mm256_mul_ps(a, b), k.neg_min_pos));
             let z = _mm256_mul_ps(q, d);
             let zc = _mm256_min_ps(z, k.forty);
             let e = rcp(k, _mm256_add_ps(exp2_below(k, zc), k.one));
             let v = _mm256_and_ps(_mm256_cmp_ps::<_CMP_LT_OQ>(z, k.forty), e);
-            let v = _mm256_and_ps(_mm256_cmp_ps::<_CMP_GT_OQ>(x, sp(s.t0)), v);
-            _mm256_blendv_ps(v, k.one, _mm256_cmp_ps::<_CMP_GE_OQ>(x, sp(s.t1)))
+            let v = _mm256_and_ps(_mm256_cmp_ps::<_CMP_GT_OQ>(x, s.t0), v);
+            _mm256_blendv_ps(v, k.one, _mm256_cmp_ps::<_CMP_GE_OQ>(x, s.t1))
         }
     }
 
@@ -827,16 +864,41 @@ mod avx2 {
         }
     }
 
-    /// `r_eff * (w . p)`.
+    /// `r_eff p` per cone class: the rod terms' inputs (each a dot product of these, so
+    /// that `r_eff` is multiplied in three times per pixel, not once per output).
     #[inline(always)]
-    unsafe fn dot_r(w: &[f32; 3], p: &[F; 3], reff: F) -> F {
+    unsafe fn times_reff(p: &[F; 3], reff: F) -> [F; 3] {
         unsafe {
-            let d = _mm256_fmadd_ps(
-                sp(w[2]),
-                p[2],
-                _mm256_fmadd_ps(sp(w[1]), p[1], _mm256_mul_ps(sp(w[0]), p[0])),
-            );
-            _mm256_mul_ps(reff, d)
+            [
+                _mm256_mul_ps(reff, p[0]),
+                _mm256_mul_ps(reff, p[1]),
+                _mm256_mul_ps(reff, p[2]),
+            ]
+        }
+    }
+
+    /// The rod terms' inputs of the RGB outputs, `s r_eff p` per cone class for `s` an `s-`
+    /// of a block on `side` (`rp` is `r_eff p`): where `s` is 1, `rp` itself, which is also
+    /// what the product gives there (`1 r_eff` is `r_eff`), so each output's rod term is a
+    /// chain of multiply-adds onto its cone term ([`rods_add`]) on every side alike.
+    #[inline(always)]
+    unsafe fn rods_in(p: &[F; 3], reff: F, rp: &[F; 3], s: F, side: Side) -> [F; 3] {
+        unsafe {
+            if side == Side::Taper {
+                times_reff(p, _mm256_mul_ps(s, reff))
+            } else {
+                *rp
+            }
+        }
+    }
+
+    /// `acc + w . srp` ([`rods_in`]'s inputs) as three multiply-adds.
+    #[inline(always)]
+    unsafe fn rods_add(w: &[f32; 3], srp: &[F; 3], acc: F) -> F {
+        unsafe {
+            let a = _mm256_fmadd_ps(sp(w[0]), srp[0], acc);
+            let a = _mm256_fmadd_ps(sp(w[1]), srp[1], a);
+            _mm256_fmadd_ps(sp(w[2]), srp[2], a)
         }
     }
 
@@ -899,12 +961,13 @@ mod avx2 {
                 let smr = minus(k, &f.goal.rods, goal.rods, r);
                 let spl = plus(k, &f.goal.cones, goal.plus, y);
                 // The gain control once, where some rendering's rods see something.
-                let (p, rl) = if seen {
-                    let p = gain(k, f, &c, reff);
-                    let rl = dot_r(&f.klh, &p, reff);
-                    (p, rl)
+                let (pg, rp, rl) = if seen {
+                    let pg = gain(k, f, &c, reff);
+                    let rp = times_reff(&pg, reff);
+                    let rl = dot3(&f.klh, rp[0], rp[1], rp[2]);
+                    (pg, rp, rl)
                 } else {
-                    ([zero; 3], zero)
+                    ([zero; 3], [zero; 3], zero)
                 };
                 let keep = if unmasked {
                     _mm256_castsi256_ps(_mm256_set1_epi32(-1))
@@ -930,6 +993,7 @@ mod avx2 {
                 }
                 let cm = f.cones.m;
                 let km = f.kh;
+                let srp = rods_in(&pg, reff, &rp, smr, goal.rods);
                 for ch in 0..3 {
                     let mut out = if cones {
                         times(dot3(&cm[ch], l, m, s), smc, goal.cones)
@@ -937,7 +1001,7 @@ mod avx2 {
                         zero
                     };
                     if goal.rods_seen() {
-                        out = times_add(dot_r(&km[ch], &p, reff), smr, goal.rods, out);
+                        out = rods_add(&km[ch], &srp, out);
                     }
                     _mm256_storeu_ps(o.rgb[ch].as_mut_ptr().add(off), _mm256_and_ps(keep, out));
                 }
@@ -1200,6 +1264,9 @@ mod avx2 {
         lum: *mut f32,
         log: *mut f32,
         post: *mut f32,
+        /// The `s-` tapers of the goal's cones and rods, then the current rendering's (the
+        /// goal's again without one).
+        tapers: [Taper; 4],
     }
 
     /// What a block adds to the row's per-lane counters: kappa, and -1 per counted lane.
@@ -1261,18 +1328,36 @@ mod avx2 {
             lum: out.lum.as_mut_ptr(),
             log: out.log.as_mut_ptr(),
             post: out.post.as_mut_ptr(),
+            // SAFETY: plain AVX register set-up (the caller's contract: AVX2).
+            tapers: std::hint::black_box(unsafe {
+                [
+                    Taper::of(&f.goal.cones),
+                    Taper::of(&f.goal.rods),
+                    Taper::of(&n.cones),
+                    Taper::of(&n.rods),
+                ]
+            }),
         };
         // SAFETY (whole loop): every access is at x..x + N <= w of rows at least w long.
         unsafe {
             let k = &K::opaque();
-            let mut ka = [
-                _mm256_loadu_ps(kappa.as_ptr()),
-                _mm256_loadu_ps(kappa.as_ptr().add(8)),
-            ];
-            let mut va = [
-                _mm256_loadu_si256(visible.as_ptr() as *const __m256i),
-                _mm256_loadu_si256(visible.as_ptr().add(8) as *const __m256i),
-            ];
+            // The kappa sums, and minus the counted lanes (the bodies add their -1 lanes).
+            let mut acc: Acc = (
+                [
+                    _mm256_loadu_ps(kappa.as_ptr()),
+                    _mm256_loadu_ps(kappa.as_ptr().add(8)),
+                ],
+                [
+                    _mm256_sub_epi32(
+                        _mm256_setzero_si256(),
+                        _mm256_loadu_si256(visible.as_ptr() as *const __m256i),
+                    ),
+                    _mm256_sub_epi32(
+                        _mm256_setzero_si256(),
+                        _mm256_loadu_si256(visible.as_ptr().add(8) as *const __m256i),
+                    ),
+                ],
+            );
             // Blocks at 0, N, 2N, ..., the last one (when w is not a multiple of N) moved back
             // to end at w: its first lanes are computed again, the same values stored again,
             // and left out of the counters.
@@ -1297,39 +1382,70 @@ mod avx2 {
                 } else {
                     [_mm256_loadu_ps(p.y.add(x)), _mm256_loadu_ps(p.y.add(x + 8))]
                 };
-                let (kap, cnt) = match dec.body(ys, [r0, r1]) {
-                    FALLBACK => fallback(f, &p, x, ys),
-                    i => {
-                        let acc = dispatch(k, f, n, &p, x, ys, i);
-                        masked(k, &p, x, acc)
-                    }
-                };
-                if skip == 0 {
-                    for h in 0..2 {
-                        ka[h] = _mm256_add_ps(ka[h], kap[h]);
-                        va[h] = _mm256_sub_epi32(va[h], cnt[h]);
-                    }
+                let i = dec.body(ys, [r0, r1]);
+                let mb = _mm_loadu_si128(p.mask.add(x) as *const __m128i);
+                // Nearly every block: no saturated pixel, every lane new, and the body adds
+                // to the row's counters itself; the others take `unclean` (a second copy of
+                // the bodies, out of the loop).
+                if skip == 0 && _mm_testz_si128(mb, mb) != 0 {
+                    dispatch(k, f, &p, x, ys, i, &mut acc);
                 } else {
-                    let first = _mm256_set1_epi32(skip as i32 - 1);
+                    let (kap, cnt) = unclean(k, f, &p, x, ys, i, mb, skip);
                     for h in 0..2 {
-                        let lane = _mm256_add_epi32(
-                            _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7),
-                            _mm256_set1_epi32(8 * h as i32),
-                        );
-                        let new = _mm256_cmpgt_epi32(lane, first);
-                        let kn = _mm256_and_ps(kap[h], _mm256_castsi256_ps(new));
-                        ka[h] = _mm256_add_ps(ka[h], kn);
-                        va[h] = _mm256_sub_epi32(va[h], _mm256_and_si256(cnt[h], new));
+                        acc.0[h] = _mm256_add_ps(acc.0[h], kap[h]);
+                        acc.1[h] = _mm256_add_epi32(acc.1[h], cnt[h]);
                     }
                 }
                 next = x + N;
             }
             let x = if w >= N { w } else { 0 };
-            _mm256_storeu_ps(kappa.as_mut_ptr(), ka[0]);
-            _mm256_storeu_ps(kappa.as_mut_ptr().add(8), ka[1]);
+            let zi = _mm256_setzero_si256();
+            _mm256_storeu_ps(kappa.as_mut_ptr(), acc.0[0]);
+            _mm256_storeu_ps(kappa.as_mut_ptr().add(8), acc.0[1]);
+            let va = [
+                _mm256_sub_epi32(zi, acc.1[0]),
+                _mm256_sub_epi32(zi, acc.1[1]),
+            ];
             _mm256_storeu_si256(visible.as_mut_ptr() as *mut __m256i, va[0]);
             _mm256_storeu_si256(visible.as_mut_ptr().add(8) as *mut __m256i, va[1]);
             x
+        }
+    }
+
+    /// A block of [`row`] with a saturated pixel or lanes a block before it counted (the
+    /// row's last, moved back by `skip` lanes): its body adds to zeroed counters (0 + v is
+    /// v), then the saturated lanes are set ([`masked`]) and the counters of the new lanes
+    /// returned.
+    #[inline(never)]
+    #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn unclean(
+        k: &K,
+        f: &Frame,
+        p: &RowPtr,
+        x: usize,
+        ys: [F; 2],
+        i: u8,
+        mb: __m128i,
+        skip: usize,
+    ) -> Acc {
+        // SAFETY: as in `row`.
+        unsafe {
+            let mut part: Acc = ([_mm256_setzero_ps(); 2], [_mm256_setzero_si256(); 2]);
+            dispatch(k, f, p, x, ys, i, &mut part);
+            let (kap, cnt) = masked(k, p, x, mb, part);
+            let first = _mm256_set1_epi32(skip as i32 - 1);
+            let mut out = part;
+            for h in 0..2 {
+                let lane = _mm256_add_epi32(
+                    _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7),
+                    _mm256_set1_epi32(8 * h as i32),
+                );
+                let new = _mm256_cmpgt_epi32(lane, first);
+                out.0[h] = _mm256_and_ps(kap[h], _mm256_castsi256_ps(new));
+                out.1[h] = _mm256_and_si256(cnt[h], new);
+            }
+            out
         }
     }
 
@@ -1379,14 +1495,13 @@ mod avx2 {
         }
     }
 
-    /// The saturated lanes of a block that a body stored: what [`block`] gives them (lum,
-    /// RGB and post 0, log `-inf`, not counted), written over the body's values; one test
-    /// of the block's 16 mask bytes where none is set (nearly every block), instead of the
-    /// lane masks in every body.
+    /// The saturated lanes (mask bytes `mb`) of a block that a body stored: what [`block`]
+    /// gives them (lum, RGB and post 0, log `-inf`, not counted), written over the body's
+    /// values, instead of the lane masks in every body; nothing where no byte is set (a
+    /// row's last block, in [`unclean`], usually).
     #[inline(always)]
-    unsafe fn masked(k: &K, p: &RowPtr, x: usize, mut acc: Acc) -> Acc {
+    unsafe fn masked(k: &K, p: &RowPtr, x: usize, mb: __m128i, mut acc: Acc) -> Acc {
         unsafe {
-            let mb = _mm_loadu_si128(p.mask.add(x) as *const __m128i);
             if _mm_testz_si128(mb, mb) != 0 {
                 return acc;
             }
@@ -1411,60 +1526,58 @@ mod avx2 {
 
     /// The body of index `i` ([`body_index`]; 0..42) on the block at `x`: one jump table.
     #[inline(always)]
-    unsafe fn dispatch(
-        k: &K,
-        f: &Frame,
-        n: &Rendering,
-        p: &RowPtr,
-        x: usize,
-        ys: [F; 2],
-        i: u8,
-    ) -> Acc {
+    unsafe fn dispatch(k: &K, f: &Frame, p: &RowPtr, x: usize, ys: [F; 2], i: u8, acc: &mut Acc) {
         unsafe {
             match i {
-                0 => body::<A, B, false, A, A>(k, f, n, p, x, ys),
-                1 => body::<A, B, true, A, B>(k, f, n, p, x, ys),
-                2 => body::<A, B, true, A, A>(k, f, n, p, x, ys),
-                3 => body::<A, B, true, A, T>(k, f, n, p, x, ys),
-                4 => body::<A, B, true, T, B>(k, f, n, p, x, ys),
-                5 => body::<A, B, true, T, A>(k, f, n, p, x, ys),
-                6 => body::<A, B, true, T, T>(k, f, n, p, x, ys),
-                7 => body::<A, A, false, A, A>(k, f, n, p, x, ys),
-                8 => body::<A, A, true, A, B>(k, f, n, p, x, ys),
-                9 => body::<A, A, true, A, A>(k, f, n, p, x, ys),
-                10 => body::<A, A, true, A, T>(k, f, n, p, x, ys),
-                11 => body::<A, A, true, T, B>(k, f, n, p, x, ys),
-                12 => body::<A, A, true, T, A>(k, f, n, p, x, ys),
-                13 => body::<A, A, true, T, T>(k, f, n, p, x, ys),
-                14 => body::<A, T, false, A, A>(k, f, n, p, x, ys),
-                15 => body::<A, T, true, A, B>(k, f, n, p, x, ys),
-                16 => body::<A, T, true, A, A>(k, f, n, p, x, ys),
-                17 => body::<A, T, true, A, T>(k, f, n, p, x, ys),
-                18 => body::<A, T, true, T, B>(k, f, n, p, x, ys),
-                19 => body::<A, T, true, T, A>(k, f, n, p, x, ys),
-                20 => body::<A, T, true, T, T>(k, f, n, p, x, ys),
-                21 => body::<T, B, false, A, A>(k, f, n, p, x, ys),
-                22 => body::<T, B, true, A, B>(k, f, n, p, x, ys),
-                23 => body::<T, B, true, A, A>(k, f, n, p, x, ys),
-                24 => body::<T, B, true, A, T>(k, f, n, p, x, ys),
-                25 => body::<T, B, true, T, B>(k, f, n, p, x, ys),
-                26 => body::<T, B, true, T, A>(k, f, n, p, x, ys),
-                27 => body::<T, B, true, T, T>(k, f, n, p, x, ys),
-                28 => body::<T, A, false, A, A>(k, f, n, p, x, ys),
-                29 => body::<T, A, true, A, B>(k, f, n, p, x, ys),
-                30 => body::<T, A, true, A, A>(k, f, n, p, x, ys),
-                31 => body::<T, A, true, A, T>(k, f, n, p, x, ys),
-                32 => body::<T, A, true, T, B>(k, f, n, p, x, ys),
-                33 => body::<T, A, true, T, A>(k, f, n, p, x, ys),
-                34 => body::<T, A, true, T, T>(k, f, n, p, x, ys),
-                35 => body::<T, T, false, A, A>(k, f, n, p, x, ys),
-                36 => body::<T, T, true, A, B>(k, f, n, p, x, ys),
-                37 => body::<T, T, true, A, A>(k, f, n, p, x, ys),
-                38 => body::<T, T, true, A, T>(k, f, n, p, x, ys),
-                39 => body::<T, T, true, T, B>(k, f, n, p, x, ys),
-                40 => body::<T, T, true, T, A>(k, f, n, p, x, ys),
-                41 => body::<T, T, true, T, T>(k, f, n, p, x, ys),
-                _ => fallback(f, p, x, ys),
+                0 => body::<A, B, false, A, A>(k, f, p, x, ys, acc),
+                1 => body::<A, B, true, A, B>(k, f, p, x, ys, acc),
+                2 => body::<A, B, true, A, A>(k, f, p, x, ys, acc),
+                3 => body::<A, B, true, A, T>(k, f, p, x, ys, acc),
+                4 => body::<A, B, true, T, B>(k, f, p, x, ys, acc),
+                5 => body::<A, B, true, T, A>(k, f, p, x, ys, acc),
+                6 => body::<A, B, true, T, T>(k, f, p, x, ys, acc),
+                7 => body::<A, A, false, A, A>(k, f, p, x, ys, acc),
+                8 => body::<A, A, true, A, B>(k, f, p, x, ys, acc),
+                9 => body::<A, A, true, A, A>(k, f, p, x, ys, acc),
+                10 => body::<A, A, true, A, T>(k, f, p, x, ys, acc),
+                11 => body::<A, A, true, T, B>(k, f, p, x, ys, acc),
+                12 => body::<A, A, true, T, A>(k, f, p, x, ys, acc),
+                13 => body::<A, A, true, T, T>(k, f, p, x, ys, acc),
+                14 => body::<A, T, false, A, A>(k, f, p, x, ys, acc),
+                15 => body::<A, T, true, A, B>(k, f, p, x, ys, acc),
+                16 => body::<A, T, true, A, A>(k, f, p, x, ys, acc),
+                17 => body::<A, T, true, A, T>(k, f, p, x, ys, acc),
+                18 => body::<A, T, true, T, B>(k, f, p, x, ys, acc),
+                19 => body::<A, T, true, T, A>(k, f, p, x, ys, acc),
+                20 => body::<A, T, true, T, T>(k, f, p, x, ys, acc),
+                21 => body::<T, B, false, A, A>(k, f, p, x, ys, acc),
+                22 => body::<T, B, true, A, B>(k, f, p, x, ys, acc),
+                23 => body::<T, B, true, A, A>(k, f, p, x, ys, acc),
+                24 => body::<T, B, true, A, T>(k, f, p, x, ys, acc),
+                25 => body::<T, B, true, T, B>(k, f, p, x, ys, acc),
+                26 => body::<T, B, true, T, A>(k, f, p, x, ys, acc),
+                27 => body::<T, B, true, T, T>(k, f, p, x, ys, acc),
+                28 => body::<T, A, false, A, A>(k, f, p, x, ys, acc),
+                29 => body::<T, A, true, A, B>(k, f, p, x, ys, acc),
+                30 => body::<T, A, true, A, A>(k, f, p, x, ys, acc),
+                31 => body::<T, A, true, A, T>(k, f, p, x, ys, acc),
+                32 => body::<T, A, true, T, B>(k, f, p, x, ys, acc),
+                33 => body::<T, A, true, T, A>(k, f, p, x, ys, acc),
+                34 => body::<T, A, true, T, T>(k, f, p, x, ys, acc),
+                35 => body::<T, T, false, A, A>(k, f, p, x, ys, acc),
+                36 => body::<T, T, true, A, B>(k, f, p, x, ys, acc),
+                37 => body::<T, T, true, A, A>(k, f, p, x, ys, acc),
+                38 => body::<T, T, true, A, T>(k, f, p, x, ys, acc),
+                39 => body::<T, T, true, T, B>(k, f, p, x, ys, acc),
+                40 => body::<T, T, true, T, A>(k, f, p, x, ys, acc),
+                41 => body::<T, T, true, T, T>(k, f, p, x, ys, acc),
+                _ => {
+                    let (kap, cnt) = fallback(f, p, x, ys);
+                    for h in 0..2 {
+                        acc.0[h] = _mm256_add_ps(acc.0[h], kap[h]);
+                        acc.1[h] = _mm256_add_epi32(acc.1[h], cnt[h]);
+                    }
+                }
             }
         }
     }
@@ -1476,17 +1589,20 @@ mod avx2 {
     unsafe fn body<const GC: u8, const GR: u8, const NOW: bool, const NC: u8, const NR: u8>(
         k: &K,
         f: &Frame,
-        n: &Rendering,
         p: &RowPtr,
         x: usize,
         ys: [F; 2],
-    ) -> Acc {
+        acc: &mut Acc,
+    ) {
         // The two vectors written out (LLVM kept a loop over them, with its counter and the
         // results through memory: 1.2 instructions per pixel).
         unsafe {
-            let (k0, c0) = half::<GC, GR, NOW, NC, NR>(k, f, n, p, x, ys[0]);
-            let (k1, c1) = half::<GC, GR, NOW, NC, NR>(k, f, n, p, x + 8, ys[1]);
-            ([k0, k1], [c0, c1])
+            let (k0, c0) = half::<GC, GR, NOW, NC, NR>(k, f, p, x, ys[0]);
+            acc.0[0] = _mm256_add_ps(acc.0[0], k0);
+            acc.1[0] = _mm256_add_epi32(acc.1[0], c0);
+            let (k1, c1) = half::<GC, GR, NOW, NC, NR>(k, f, p, x + 8, ys[1]);
+            acc.0[1] = _mm256_add_ps(acc.0[1], k1);
+            acc.1[1] = _mm256_add_epi32(acc.1[1], c1);
         }
     }
 
@@ -1495,13 +1611,11 @@ mod avx2 {
     unsafe fn half<const GC: u8, const GR: u8, const NOW: bool, const NC: u8, const NR: u8>(
         k: &K,
         f: &Frame,
-        n: &Rendering,
         p: &RowPtr,
         off: usize,
         y: F,
     ) -> (F, __m256i) {
         let (gc, gr, nc, nr) = (side_of(GC), side_of(GR), side_of(NC), side_of(NR));
-        let g = &f.goal;
         // SAFETY: as in `row`.
         unsafe {
             let zero = _mm256_setzero_ps();
@@ -1524,15 +1638,16 @@ mod avx2 {
                 let den = _mm256_min_ps(_mm256_fmadd_ps(rr, sp(f.inv_h), k.one), k.max);
                 let reff = _mm256_mul_ps(rr, rcp(k, den));
                 let ycc = dot3(&f.cones.y, l, m, s);
-                let smc = minus(k, &g.cones, gc, y);
-                let smr = minus(k, &g.rods, gr, r);
+                let smc = minus_t(k, &p.tapers[0], gc, y);
+                let smr = minus_t(k, &p.tapers[1], gr, r);
                 // The gain control once, where some rendering's rods see something.
-                let (pg, rl) = if GR != B || (NOW && NR != B) {
+                let (pg, rp, rl) = if GR != B || (NOW && NR != B) {
                     let pg = gain(k, f, &c, reff);
-                    let rl = dot_r(&f.klh, &pg, reff);
-                    (pg, rl)
+                    let rp = times_reff(&pg, reff);
+                    let rl = dot3(&f.klh, rp[0], rp[1], rp[2]);
+                    (pg, rp, rl)
                 } else {
-                    ([zero; 3], zero)
+                    ([zero; 3], [zero; 3], zero)
                 };
                 // (Saturated lanes are set by `row` afterwards: see `masked`.)
                 let lum = times_add(rl, smr, gr, times(ycc, smc, gc));
@@ -1545,10 +1660,11 @@ mod avx2 {
                 let log = _mm256_blendv_ps(k.neg_inf, lg, valid);
                 _mm256_storeu_ps(p.log.add(off), log);
                 let (cm, km) = (&f.cones.m, &f.kh);
+                let srp = rods_in(&pg, reff, &rp, smr, gr);
                 for ch in 0..3 {
                     let mut o = times(dot3(&cm[ch], l, m, s), smc, gc);
                     if GR != B {
-                        o = times_add(dot_r(&km[ch], &pg, reff), smr, gr, o);
+                        o = rods_add(&km[ch], &srp, o);
                     }
                     _mm256_storeu_ps(p.rgb[ch].add(off), o);
                 }
@@ -1557,9 +1673,8 @@ mod avx2 {
                 let counted = valid;
                 let (post, kappa) = match NOW {
                     true => {
-                        let rd = n;
-                        let smc_t = minus(k, &rd.cones, nc, y);
-                        let smr_t = minus(k, &rd.rods, nr, r);
+                        let smc_t = minus_t(k, &p.tapers[2], nc, y);
+                        let smr_t = minus_t(k, &p.tapers[3], nr, r);
                         let lum_t = times_add(rl, smr_t, nr, times(ycc, smc_t, nc));
                         let num = _mm256_max_ps(lum_t, zero);
                         let inv = rcp(k, _mm256_max_ps(lum, k.min_pos));
@@ -2000,23 +2115,45 @@ multiversion! {
     }
 }
 
-/// The encoder's table in AVX2 registers: 8 codes from 8 linear values in [0, 1] with one
-/// gather ([`super::encode::Encoder::encode`]'s table and step), and 8 pixels' three codes
-/// stored as 24 interleaved bytes. Shared by [`encode_rows_avx2`] and [`finish_rgb8_avx2`].
+/// The encoder's vector table in AVX2 registers: 8 codes from 8 linear values with one gather
+/// and one add ([`super::encode::Encoder::vector_parts`]: the code lands in each lane's top
+/// byte), and 8 pixels' three codes stored as 24 interleaved bytes. Shared by
+/// [`encode_rows_avx2`] and [`finish_rgb8_avx2`].
 #[cfg(target_arch = "x86_64")]
 #[derive(Clone, Copy)]
 struct Avx2Codes {
-    off: std::arch::x86_64::__m256i,
-    top: std::arch::x86_64::__m256i,
-    low_mask: std::arch::x86_64::__m256i,
-    thr_mask: std::arch::x86_64::__m256i,
     sh: std::arch::x86_64::__m128i,
+    /// The least value the table indexes (every value below it codes 0, as it does).
+    lo: std::arch::x86_64::__m256,
+    /// The table's address minus its first cell's offset: indexed by the cell itself (only
+    /// cells in the table are read).
     table: *const i32,
-    /// Bytes 0-2 of each of the four pixels of a 128-bit lane to the lane's first 12.
-    pick: std::arch::x86_64::__m256i,
+    /// Per channel, the top byte of each of the four pixels of a 128-bit lane to the
+    /// channel's bytes among the lane's first 12 (R, G, B interleaved).
+    pick: [std::arch::x86_64::__m256i; 3],
     /// The two lanes' 12 bytes to the first 24.
     join: std::arch::x86_64::__m256i,
 }
+
+/// [`Avx2Codes::pick`]'s bytes: byte 3 (the code) of pixel `q` of a 128-bit lane to byte
+/// `3 q + ch`, -1 (zero) elsewhere.
+#[cfg(target_arch = "x86_64")]
+const PICK: [[i8; 32]; 3] = {
+    let mut t = [[-1i8; 32]; 3];
+    let mut ch = 0;
+    while ch < 3 {
+        let mut i = 0;
+        while i < 32 {
+            let j = i % 16;
+            if j < 12 && j % 3 == ch {
+                t[ch][i] = (4 * (j / 3) + 3) as i8;
+            }
+            i += 1;
+        }
+        ch += 1;
+    }
+    t
+};
 
 #[cfg(target_arch = "x86_64")]
 impl Avx2Codes {
@@ -2025,50 +2162,39 @@ impl Avx2Codes {
     #[inline(always)]
     unsafe fn new(enc: &super::encode::Encoder) -> Avx2Codes {
         use std::arch::x86_64::*;
-        let (table, shift, first) = enc.parts();
+        let (table, shift, cell, lo) = enc.vector_parts();
         unsafe {
             Avx2Codes {
-                off: _mm256_set1_epi32(first as i32 - 1),
-                top: _mm256_set1_epi32(table.len() as i32 - 1),
-                low_mask: _mm256_set1_epi32(((1u32 << shift) - 1) as i32),
-                thr_mask: _mm256_set1_epi32(0x00ff_ffff),
                 sh: _mm_cvtsi32_si128(shift as i32),
-                table: table.as_ptr() as *const i32,
-                pick: _mm256_setr_epi8(
-                    0, 1, 2, 4, 5, 6, 8, 9, 10, 12, 13, 14, -1, -1, -1, -1, 0, 1, 2, 4, 5, 6, 8, 9,
-                    10, 12, 13, 14, -1, -1, -1, -1,
-                ),
+                lo: _mm256_set1_ps(lo),
+                table: (table.as_ptr() as *const i32).wrapping_sub(cell as usize),
+                pick: PICK.map(|b| _mm256_loadu_si256(b.as_ptr() as *const __m256i)),
                 join: _mm256_setr_epi32(0, 1, 2, 4, 5, 6, 3, 7),
             }
         }
     }
 
-    /// The codes of 8 values already in [0, 1] (every gathered index is clamped to the table).
+    /// The codes of 8 values at most 1 or NaN (clamped here to at least the table's least
+    /// value, NaN to it), each in its lane's top byte (the rest is not zero).
     ///
     /// # Safety
-    /// The CPU must have AVX2.
+    /// The CPU must have AVX2; no lane of `v` above 1 (the index would pass the table's end).
     #[inline(always)]
     unsafe fn code(&self, v: std::arch::x86_64::__m256) -> std::arch::x86_64::__m256i {
         use std::arch::x86_64::*;
         unsafe {
-            let bits = _mm256_castps_si256(v);
-            let zi = _mm256_setzero_si256();
-            let c = _mm256_sub_epi32(_mm256_srl_epi32(bits, self.sh), self.off);
-            let c = _mm256_min_epi32(_mm256_max_epi32(c, zi), self.top);
-            let e = _mm256_i32gather_epi32::<4>(self.table, c);
-            let low = _mm256_and_si256(bits, self.low_mask);
-            let thr = _mm256_and_si256(e, self.thr_mask);
-            // low >= thr (both below 2^24: a signed compare is exact) is all ones: subtract.
-            let step = _mm256_cmpgt_epi32(thr, low);
-            let base = _mm256_srli_epi32::<24>(e);
-            _mm256_add_epi32(_mm256_add_epi32(base, _mm256_set1_epi32(1)), step)
+            // max returns its second operand on NaN: NaN to `lo`.
+            let bits = _mm256_castps_si256(_mm256_max_ps(v, self.lo));
+            let e = _mm256_i32gather_epi32::<4>(self.table, _mm256_srl_epi32(bits, self.sh));
+            _mm256_add_epi32(e, bits)
         }
     }
 
-    /// Stores 8 pixels' codes as 24 interleaved bytes R, G, B at `dst`.
+    /// Stores 8 pixels' codes ([`Avx2Codes::code`]) as 24 interleaved bytes R, G, B at `dst`;
+    /// with `wide`, by one 32-byte store whose last 8 bytes are zeros.
     ///
     /// # Safety
-    /// The CPU must have AVX2; `dst` is valid for 24 bytes of writes.
+    /// The CPU must have AVX2; `dst` is valid for 24 bytes of writes, 32 with `wide`.
     #[inline(always)]
     unsafe fn store(
         &self,
@@ -2076,14 +2202,22 @@ impl Avx2Codes {
         g: std::arch::x86_64::__m256i,
         b: std::arch::x86_64::__m256i,
         dst: *mut u8,
+        wide: bool,
     ) {
         use std::arch::x86_64::*;
         unsafe {
             let px = _mm256_or_si256(
-                r,
-                _mm256_or_si256(_mm256_slli_epi32::<8>(g), _mm256_slli_epi32::<16>(b)),
+                _mm256_shuffle_epi8(r, self.pick[0]),
+                _mm256_or_si256(
+                    _mm256_shuffle_epi8(g, self.pick[1]),
+                    _mm256_shuffle_epi8(b, self.pick[2]),
+                ),
             );
-            let packed = _mm256_permutevar8x32_epi32(_mm256_shuffle_epi8(px, self.pick), self.join);
+            let packed = _mm256_permutevar8x32_epi32(px, self.join);
+            if wide {
+                _mm256_storeu_si256(dst as *mut __m256i, packed);
+                return;
+            }
             _mm_storeu_si128(dst as *mut __m128i, _mm256_castsi256_si128(packed));
             _mm_storel_epi64(
                 dst.add(16) as *mut __m128i,
@@ -2110,15 +2244,15 @@ unsafe fn encode_rows_avx2(enc: &super::encode::Encoder, lin: &[f32], out: &mut 
     // 3x..3x + 24 <= 3w.
     unsafe {
         let codes = Avx2Codes::new(enc);
-        let (zero, one) = (_mm256_setzero_ps(), _mm256_set1_ps(1.0));
-        // Clamp to [0, 1] with NaN to 0 (max/min return their second operand on NaN).
-        let code = |v: __m256| codes.code(_mm256_min_ps(_mm256_max_ps(v, zero), one));
+        let one = _mm256_set1_ps(1.0);
+        // At most 1 (min returns its second operand on NaN: NaN stays, `code` takes it).
+        let code = |v: __m256| codes.code(_mm256_min_ps(one, v));
         let o = out.as_mut_ptr();
         while x + 8 <= w {
             let r = code(_mm256_loadu_ps(l0.as_ptr().add(x)));
             let g = code(_mm256_loadu_ps(l1.as_ptr().add(x)));
             let b = code(_mm256_loadu_ps(l2.as_ptr().add(x)));
-            codes.store(r, g, b, o.add(3 * x));
+            codes.store(r, g, b, o.add(3 * x), false);
             x += 8;
         }
     }
@@ -2129,47 +2263,35 @@ unsafe fn encode_rows_avx2(enc: &super::encode::Encoder, lin: &[f32], out: &mut 
     }
 }
 
-/// The whole final step of one row with AVX2 (`finish_map_simd` and [`encode_rows_avx2`] in
-/// one loop, 8 pixels at a time): the codes go from registers to the interleaved bytes, with
-/// no planar linear row stored and read back. The same numbers: the same products in the
-/// same order; [`gamut_map`] per lane where some lane of the 8 is outside the cube (it
-/// leaves in-gamut pixels bit for bit unchanged); saturated pixels 1 (code 255). Returns the
-/// row's saturated pixels.
+/// The runs of 8 pixels of [`finish_rgb8_avx2`] from `x` while `x + 8 <= end`, each stored
+/// by [`Avx2Codes::store`] (`WIDE`: 32 bytes, one store); returns where they stopped and
+/// `sat` minus the saturated lanes. (A const parameter, so that the two loops are compiled
+/// apart: with a `bool` LLVM kept one loop and tested it per run.)
 ///
 /// # Safety
-/// The CPU must have AVX2.
+/// As [`finish_rgb8_avx2`]'s loop: AVX2, every row at least `end` long, `out` (at `o`)
+/// `3 end` bytes long, and `3 end + 8` with `WIDE`.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn finish_rgb8_avx2(
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+unsafe fn finish_runs<const WIDE: bool>(
     k: &FinishK,
-    inp: FinishIn<'_>,
-    enc: &super::encode::Encoder,
-    out: &mut [u8],
-) -> u64 {
+    inp: &FinishIn<'_>,
+    codes: &Avx2Codes,
+    o: *mut u8,
+    mut x: usize,
+    end: usize,
+    mut sat: std::arch::x86_64::__m256i,
+) -> (usize, std::arch::x86_64::__m256i) {
     use std::arch::x86_64::*;
-    let w = inp
-        .mask
-        .len()
-        .min(inp.gains.len())
-        .min(inp.post.len())
-        .min(inp.rgb[0].len())
-        .min(inp.rgb[1].len())
-        .min(inp.rgb[2].len())
-        .min(out.len() / 3);
-    let mut saturated: u64;
-    let mut x = 0;
-    // SAFETY (whole block): loads read x..x + 8 <= w of rows at least w long; the 24-byte
-    // store writes 3x..3x + 24 <= 3w; `Avx2Codes::code` clamps every gathered index.
+    // SAFETY: the caller's contract.
     unsafe {
         let zero = _mm256_setzero_ps();
         let one = _mm256_set1_ps(1.0);
         let dim = _mm256_set1_ps(k.dim);
         let one_bits = _mm256_castps_si256(one);
-        let mut sat = _mm256_setzero_si256();
         let zi = _mm256_setzero_si256();
-        let codes = Avx2Codes::new(enc);
-        let o = out.as_mut_ptr();
-        while x + 8 <= w {
+        while x + 8 <= end {
             let f = _mm256_mul_ps(
                 _mm256_mul_ps(
                     _mm256_loadu_ps(inp.gains.as_ptr().add(x)),
@@ -2217,6 +2339,7 @@ unsafe fn finish_rgb8_avx2(
                     codes.code(c[1]),
                     codes.code(c[2]),
                     o.add(3 * x),
+                    WIDE,
                 );
                 x += 8;
                 continue;
@@ -2229,9 +2352,62 @@ unsafe fn finish_rgb8_avx2(
             sat = _mm256_add_epi32(sat, white);
             let white = _mm256_castsi256_ps(white);
             let code = |ch: usize| codes.code(_mm256_blendv_ps(c[ch], one, white));
-            codes.store(code(0), code(1), code(2), o.add(3 * x));
+            codes.store(code(0), code(1), code(2), o.add(3 * x), WIDE);
             x += 8;
         }
+        (x, sat)
+    }
+}
+
+/// The whole final step of one row with AVX2 (`finish_map_simd` and [`encode_rows_avx2`] in
+/// one loop, 8 pixels at a time): the codes go from registers to the interleaved bytes, with
+/// no planar linear row stored and read back. The same numbers: the same products in the
+/// same order; [`gamut_map`] per lane where some lane of the 8 is outside the cube (it
+/// leaves in-gamut pixels bit for bit unchanged); saturated pixels 1 (code 255). Returns the
+/// row's saturated pixels.
+///
+/// # Safety
+/// The CPU must have AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn finish_rgb8_avx2(
+    k: &FinishK,
+    inp: FinishIn<'_>,
+    enc: &super::encode::Encoder,
+    out: &mut [u8],
+) -> u64 {
+    use std::arch::x86_64::*;
+    let w = inp
+        .mask
+        .len()
+        .min(inp.gains.len())
+        .min(inp.post.len())
+        .min(inp.rgb[0].len())
+        .min(inp.rgb[1].len())
+        .min(inp.rgb[2].len())
+        .min(out.len() / 3);
+    let mut saturated: u64;
+    let x;
+    // SAFETY (whole block): loads read x..x + 8 <= w of rows at least w long; the stores
+    // write 3x..3x + 24 <= 3w, or 3x..3x + 32 <= 3w in the wide runs (x + 11 <= w); every
+    // value given to `Avx2Codes::code` is at most 1 (in-cube lanes, the clamped
+    // gamut-mapped ones, white).
+    unsafe {
+        let codes = Avx2Codes::new(enc);
+        let o = out.as_mut_ptr();
+        // First while 32 bytes fit at 3x (the 8 past a run's 24, zero, are written over by
+        // the next run's), then the last runs by a 16- and an 8-byte store.
+        let (x1, sat) = finish_runs::<true>(
+            k,
+            &inp,
+            &codes,
+            o,
+            0,
+            w.saturating_sub(3),
+            _mm256_setzero_si256(),
+        );
+        let (x2, sat) = finish_runs::<false>(k, &inp, &codes, o, x1, w, sat);
+        x = x2;
         let mut lanes = [0i32; 8];
         _mm256_storeu_si256(lanes.as_mut_ptr() as *mut __m256i, sat);
         saturated = lanes.iter().map(|&v| u64::from(v.unsigned_abs())).sum();
