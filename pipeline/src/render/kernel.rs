@@ -1106,7 +1106,7 @@ mod avx2 {
         thr: F,
         sign: F,
         /// Body index per lane mask ([`BODY_NOW`] or [`BODY_ADAPTED`]).
-        table: &'static [u8; 128],
+        table: &'static [u8; 256],
     }
 
     /// Mask bits of [`Decide`]: some lane of either rendering at or above its cone `t2`
@@ -1143,17 +1143,28 @@ mod avx2 {
     /// The body index of a block whose `s+` fires.
     const FALLBACK: u8 = 42;
 
-    const fn body_table(now: bool) -> [u8; 128] {
-        let mut t = [0u8; 128];
+    /// Body index per lane mask; the eighth bit (NaN threshold) never set, kept so that a
+    /// mask indexes the table as it is.
+    const fn body_table(now: bool) -> [u8; 256] {
+        let mut t = [0u8; 256];
         let mut i = 0;
-        while i < 128 {
-            t[i] = body_index(i, now);
+        while i < 256 {
+            t[i] = body_index(i & 127, now);
             i += 1;
         }
         t
     }
-    static BODY_NOW: [u8; 128] = body_table(true);
-    static BODY_ADAPTED: [u8; 128] = body_table(false);
+    static BODY_NOW: [u8; 256] = body_table(true);
+    static BODY_ADAPTED: [u8; 256] = body_table(false);
+    // `dispatch`'s SAFETY: every entry of both tables is a body index, checked when compiling.
+    const _: () = {
+        let (a, b) = (body_table(true), body_table(false));
+        let mut i = 0;
+        while i < 256 {
+            assert!(a[i] <= FALLBACK && b[i] <= FALLBACK);
+            i += 1;
+        }
+    };
 
     /// The least f32 above `v` (finite `v`; `f32::next_up` is newer than the crate's MSRV).
     #[inline(always)]
@@ -1245,7 +1256,8 @@ mod avx2 {
                 let v = _mm256_max_ps(u, _mm256_permute2f128_ps::<1>(u, u));
                 let lanes = _mm256_permutevar8x32_ps(v, self.pick);
                 let m = _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_GE_OQ>(lanes, self.thr));
-                self.table[(m & 127) as usize]
+                // (8 mask bits: the table has 256 entries, so no index mask or bound check.)
+                self.table[m as u8 as usize]
             }
         }
     }
@@ -1299,7 +1311,7 @@ mod avx2 {
             && out.lum.len() >= w
             && out.log.len() >= w
             && out.post.len() >= w;
-        if f.mode != Mode::Full || !fits {
+        if f.mode != Mode::Full || !fits || w < N {
             return 0;
         }
         // SAFETY: the caller's contract (AVX2).
@@ -1358,47 +1370,37 @@ mod avx2 {
                     ),
                 ],
             );
-            // Blocks at 0, N, 2N, ..., the last one (when w is not a multiple of N) moved back
-            // to end at w: its first lanes are computed again, the same values stored again,
-            // and left out of the counters.
-            let mut next = 0;
-            while next < w && w >= N {
-                let x = next.min(w - N);
-                let skip = next - x;
-                let (r0, r1) = (_mm256_loadu_ps(p.r.add(x)), _mm256_loadu_ps(p.r.add(x + 8)));
-                // (No closure: it might not be inlined into the target-feature copy.)
-                let ys = if p.y.is_null() {
-                    let (a, b) = (sp(p.yw[0]), sp(p.yw[1]));
-                    [
-                        _mm256_add_ps(
-                            _mm256_mul_ps(a, _mm256_loadu_ps(p.l.add(x))),
-                            _mm256_mul_ps(b, _mm256_loadu_ps(p.m.add(x))),
-                        ),
-                        _mm256_add_ps(
-                            _mm256_mul_ps(a, _mm256_loadu_ps(p.l.add(x + 8))),
-                            _mm256_mul_ps(b, _mm256_loadu_ps(p.m.add(x + 8))),
-                        ),
-                    ]
-                } else {
-                    [_mm256_loadu_ps(p.y.add(x)), _mm256_loadu_ps(p.y.add(x + 8))]
-                };
-                let i = dec.body(ys, [r0, r1]);
-                let mb = _mm_loadu_si128(p.mask.add(x) as *const __m128i);
-                // Nearly every block: no saturated pixel, every lane new, and the body adds
-                // to the row's counters itself; the others take `unclean` (a second copy of
-                // the bodies, out of the loop).
-                if skip == 0 && _mm_testz_si128(mb, mb) != 0 {
+            // Blocks at 0, N, 2N, ... while a whole one fits (no skipped lanes to test per
+            // block), then the last one (when w is not a multiple of N) moved back to end at
+            // w: its first lanes are computed again, the same values stored again, and left
+            // out of the counters (`unclean`).
+            let full = w - w % N;
+            let mut x = 0;
+            while x < full {
+                let (ys, i, mb) = prepare(&dec, &p, x);
+                // Nearly every block: no saturated pixel, and the body adds to the row's
+                // counters itself; the others take `unclean` (a second copy of the bodies, out
+                // of the loop).
+                if _mm_testz_si128(mb, mb) != 0 {
                     dispatch(k, f, &p, x, ys, i, &mut acc);
                 } else {
-                    let (kap, cnt) = unclean(k, f, &p, x, ys, i, mb, skip);
+                    let (kap, cnt) = unclean(k, f, &p, x, ys, i, mb, 0);
                     for h in 0..2 {
                         acc.0[h] = _mm256_add_ps(acc.0[h], kap[h]);
                         acc.1[h] = _mm256_add_epi32(acc.1[h], cnt[h]);
                     }
                 }
-                next = x + N;
+                x += N;
             }
-            let x = if w >= N { w } else { 0 };
+            if full < w {
+                let x = w - N;
+                let (ys, i, mb) = prepare(&dec, &p, x);
+                let (kap, cnt) = unclean(k, f, &p, x, ys, i, mb, full - x);
+                for h in 0..2 {
+                    acc.0[h] = _mm256_add_ps(acc.0[h], kap[h]);
+                    acc.1[h] = _mm256_add_epi32(acc.1[h], cnt[h]);
+                }
+            }
             let zi = _mm256_setzero_si256();
             _mm256_storeu_ps(kappa.as_mut_ptr(), acc.0[0]);
             _mm256_storeu_ps(kappa.as_mut_ptr().add(8), acc.0[1]);
@@ -1408,7 +1410,34 @@ mod avx2 {
             ];
             _mm256_storeu_si256(visible.as_mut_ptr() as *mut __m256i, va[0]);
             _mm256_storeu_si256(visible.as_mut_ptr().add(8) as *mut __m256i, va[1]);
-            x
+            w
+        }
+    }
+
+    /// The Y of the block at `x` (read, or from L and M), its body index ([`Decide::body`])
+    /// and its saturation mask bytes.
+    #[inline(always)]
+    unsafe fn prepare(dec: &Decide, p: &RowPtr, x: usize) -> ([F; 2], u8, __m128i) {
+        // SAFETY: as in `row` (x + N <= w).
+        unsafe {
+            let (r0, r1) = (_mm256_loadu_ps(p.r.add(x)), _mm256_loadu_ps(p.r.add(x + 8)));
+            let ys = if p.y.is_null() {
+                let (a, b) = (sp(p.yw[0]), sp(p.yw[1]));
+                [
+                    _mm256_add_ps(
+                        _mm256_mul_ps(a, _mm256_loadu_ps(p.l.add(x))),
+                        _mm256_mul_ps(b, _mm256_loadu_ps(p.m.add(x))),
+                    ),
+                    _mm256_add_ps(
+                        _mm256_mul_ps(a, _mm256_loadu_ps(p.l.add(x + 8))),
+                        _mm256_mul_ps(b, _mm256_loadu_ps(p.m.add(x + 8))),
+                    ),
+                ]
+            } else {
+                [_mm256_loadu_ps(p.y.add(x)), _mm256_loadu_ps(p.y.add(x + 8))]
+            };
+            let i = dec.body(ys, [r0, r1]);
+            (ys, i, _mm_loadu_si128(p.mask.add(x) as *const __m128i))
         }
     }
 
@@ -1528,6 +1557,11 @@ mod avx2 {
     #[inline(always)]
     unsafe fn dispatch(k: &K, f: &Frame, p: &RowPtr, x: usize, ys: [F; 2], i: u8, acc: &mut Acc) {
         unsafe {
+            if i > FALLBACK {
+                // SAFETY: the body tables hold 0..=FALLBACK only (asserted at compile time
+                // below them), so no range check is needed before the jump table.
+                std::hint::unreachable_unchecked();
+            }
             match i {
                 0 => body::<A, B, false, A, A>(k, f, p, x, ys, acc),
                 1 => body::<A, B, true, A, B>(k, f, p, x, ys, acc),

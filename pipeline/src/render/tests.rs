@@ -917,99 +917,101 @@ fn avx2_row_bodies_give_the_block_kernels_bits() {
         return;
     }
     let mut rng = Lcg(29);
-    let w = 16 * 40 + 5;
-    let mut p: [Vec<f32>; 5] = std::array::from_fn(|_| vec![0.0; w]);
-    let mut mask = vec![0u8; w];
-    let d = DisplayModel::new(DisplayParams::default()).unwrap();
-    for case in 0..60 {
-        let goal = Thresholds {
-            cones: 10f64.powf(-3.0 + 4.0 * f64::from(rng.unit())),
-            rods: 10f64.powf(-4.0 + 3.0 * f64::from(rng.unit())),
-        };
-        let now = match case % 3 {
-            0 => goal,
-            // Every fifth case a viewer coming into the light (thresholds below the goal's):
-            // blocks whose rods only the current rendering sees, where the bodies compute
-            // the shared gain control for it alone.
-            _ if case % 5 == 3 => Thresholds {
-                cones: goal.cones * 10f64.powf(-0.5 - f64::from(rng.unit())),
-                rods: goal.rods * 10f64.powf(-1.0 - f64::from(rng.unit())),
-            },
-            _ => Thresholds {
-                cones: goal.cones * 10f64.powf(f64::from(rng.unit()) * 2.0 - 0.5),
-                rods: goal.rods * 10f64.powf(f64::from(rng.unit()) * 2.0 - 0.5),
-            },
-        };
-        for b in 0..w.div_ceil(16) {
-            // Per block: a level around the cone thresholds and one for the rods, a spread
-            // within the block of 0, 1% or a factor 3.
-            let lum = (goal.cones * 10f64.powf(f64::from(rng.unit()) * 6.0 - 3.0)) as f32;
-            let rod = (goal.rods * 10f64.powf(f64::from(rng.unit()) * 6.0 - 3.0)) as f32;
-            let spread = [0.0, 0.01, 2.0][(rng.unit() * 3.0) as usize % 3];
-            let masked = rng.unit() < 0.2;
-            for i in b * 16..((b + 1) * 16).min(w) {
-                let v = 1.0 + spread * rng.unit();
-                let tint: [f32; 3] = std::array::from_fn(|_| 0.8 + 0.4 * rng.unit());
-                for c in 0..3 {
-                    p[c][i] = D65[c] * tint[c] * lum * v;
+    // A row with a moved-back last block, one of whole blocks, one of a block and a pixel.
+    for w in [16 * 40 + 5, 16 * 40, 17] {
+        let mut p: [Vec<f32>; 5] = std::array::from_fn(|_| vec![0.0; w]);
+        let mut mask = vec![0u8; w];
+        let d = DisplayModel::new(DisplayParams::default()).unwrap();
+        for case in 0..60 {
+            let goal = Thresholds {
+                cones: 10f64.powf(-3.0 + 4.0 * f64::from(rng.unit())),
+                rods: 10f64.powf(-4.0 + 3.0 * f64::from(rng.unit())),
+            };
+            let now = match case % 3 {
+                0 => goal,
+                // Every fifth case a viewer coming into the light (thresholds below the goal's):
+                // blocks whose rods only the current rendering sees, where the bodies compute
+                // the shared gain control for it alone.
+                _ if case % 5 == 3 => Thresholds {
+                    cones: goal.cones * 10f64.powf(-0.5 - f64::from(rng.unit())),
+                    rods: goal.rods * 10f64.powf(-1.0 - f64::from(rng.unit())),
+                },
+                _ => Thresholds {
+                    cones: goal.cones * 10f64.powf(f64::from(rng.unit()) * 2.0 - 0.5),
+                    rods: goal.rods * 10f64.powf(f64::from(rng.unit()) * 2.0 - 0.5),
+                },
+            };
+            for b in 0..w.div_ceil(16) {
+                // Per block: a level around the cone thresholds and one for the rods, a spread
+                // within the block of 0, 1% or a factor 3.
+                let lum = (goal.cones * 10f64.powf(f64::from(rng.unit()) * 6.0 - 3.0)) as f32;
+                let rod = (goal.rods * 10f64.powf(f64::from(rng.unit()) * 6.0 - 3.0)) as f32;
+                let spread = [0.0, 0.01, 2.0][(rng.unit() * 3.0) as usize % 3];
+                let masked = rng.unit() < 0.2;
+                for i in b * 16..((b + 1) * 16).min(w) {
+                    let v = 1.0 + spread * rng.unit();
+                    let tint: [f32; 3] = std::array::from_fn(|_| 0.8 + 0.4 * rng.unit());
+                    for c in 0..3 {
+                        p[c][i] = D65[c] * tint[c] * lum * v;
+                    }
+                    p[3][i] = rod * (1.0 + spread * rng.unit());
+                    p[4][i] = 0.689903 * p[0][i] + 0.348322 * p[1][i];
+                    mask[i] = u8::from(masked && rng.unit() < 0.1);
                 }
-                p[3][i] = rod * (1.0 + spread * rng.unit());
-                p[4][i] = 0.689903 * p[0][i] + 0.348322 * p[1][i];
-                mask[i] = u8::from(masked && rng.unit() < 0.1);
             }
-        }
-        let settings = RenderSettings {
-            pupil: if case % 5 == 1 {
-                Pupil::FixedDiameterMm(5.0)
-            } else {
-                Pupil::default()
-            },
-            ..RenderSettings::default()
-        };
-        let r = Renderer::new(w, 1, DisplayParams::default(), settings).unwrap();
-        let k = r.kernel(&View { now, goal }, d.reference_gains()).unwrap();
-        let fr = kernel::Frame::new(&k);
-        let inp = kernel::RowIn {
-            lmsry: [&p[0], &p[1], &p[2], &p[3], &p[4]],
-            mask: &mask,
-            yw: (case % 2 == 1).then_some([0.689903, 0.348322]),
-        };
-        let run = |blocks: bool| {
-            let mut b: [Vec<f32>; 6] = std::array::from_fn(|_| vec![0.0; w]);
-            let [r0, r1, r2, lum, log, post] = &mut b;
-            let mut out = kernel::RowOut {
-                rgb: [r0, r1, r2],
-                lum,
-                log,
-                post,
+            let settings = RenderSettings {
+                pupil: if case % 5 == 1 {
+                    Pupil::FixedDiameterMm(5.0)
+                } else {
+                    Pupil::default()
+                },
+                ..RenderSettings::default()
             };
-            let acc = if blocks {
-                kernel::full_row_blocks(Isa::Avx2, &fr, inp, &mut out)
-            } else {
-                kernel::full_row(Isa::Avx2, &k, &fr, inp, &mut out)
+            let r = Renderer::new(w, 1, DisplayParams::default(), settings).unwrap();
+            let k = r.kernel(&View { now, goal }, d.reference_gains()).unwrap();
+            let fr = kernel::Frame::new(&k);
+            let inp = kernel::RowIn {
+                lmsry: [&p[0], &p[1], &p[2], &p[3], &p[4]],
+                mask: &mask,
+                yw: (case % 2 == 1).then_some([0.689903, 0.348322]),
             };
-            (b, acc)
-        };
-        let (want, want_acc) = run(true);
-        let (got, acc) = run(false);
-        for (q, (g, e)) in got.iter().zip(&want).enumerate() {
-            for i in 0..w {
-                assert_eq!(
-                    g[i].to_bits(),
-                    e[i].to_bits(),
-                    "case {case} output {q} px {i}: {} vs {}",
-                    g[i],
-                    e[i]
-                );
+            let run = |blocks: bool| {
+                let mut b: [Vec<f32>; 6] = std::array::from_fn(|_| vec![0.0; w]);
+                let [r0, r1, r2, lum, log, post] = &mut b;
+                let mut out = kernel::RowOut {
+                    rgb: [r0, r1, r2],
+                    lum,
+                    log,
+                    post,
+                };
+                let acc = if blocks {
+                    kernel::full_row_blocks(Isa::Avx2, &fr, inp, &mut out)
+                } else {
+                    kernel::full_row(Isa::Avx2, &k, &fr, inp, &mut out)
+                };
+                (b, acc)
+            };
+            let (want, want_acc) = run(true);
+            let (got, acc) = run(false);
+            for (q, (g, e)) in got.iter().zip(&want).enumerate() {
+                for i in 0..w {
+                    assert_eq!(
+                        g[i].to_bits(),
+                        e[i].to_bits(),
+                        "case {case} output {q} px {i}: {} vs {}",
+                        g[i],
+                        e[i]
+                    );
+                }
             }
+            // The AVX2 row counts its last, overlapping block's new lanes in other lanes of its
+            // per-lane f32 sums: the kappa sum may differ by rounding.
+            assert_eq!(acc.visible, want_acc.visible, "case {case}");
+            assert!(
+                (acc.kappa_sum - want_acc.kappa_sum).abs() <= 1e-6 * want_acc.kappa_sum.abs(),
+                "case {case}: {acc:?} vs {want_acc:?}"
+            );
         }
-        // The AVX2 row counts its last, overlapping block's new lanes in other lanes of its
-        // per-lane f32 sums: the kappa sum may differ by rounding.
-        assert_eq!(acc.visible, want_acc.visible, "case {case}");
-        assert!(
-            (acc.kappa_sum - want_acc.kappa_sum).abs() <= 1e-6 * want_acc.kappa_sum.abs(),
-            "case {case}: {acc:?} vs {want_acc:?}"
-        );
     }
 }
 
