@@ -137,17 +137,6 @@ impl ImpulseScratch {
         }
     }
 
-    /// Scratch that holds nothing, for a caller that never filters with it (any use with the
-    /// phase kernel fails its length check).
-    pub fn unused() -> Self {
-        ImpulseScratch {
-            ring: Vec::new(),
-            slot_row: [usize::MAX; RING],
-            out: Vec::new(),
-            keep: false,
-        }
-    }
-
     /// Scratch whose calls go on from the rows the last call left in the ring: for row ranges
     /// of one mosaic in order (the serial bands), so the rows within reach above a range are
     /// not de-interleaved again. The caller must [`forget`](Self::forget) the ring for each

@@ -23,15 +23,15 @@
 
 use super::layout::{normalise_f32, normalise_sum_i32, normalise_whole, recip_of, Layout, Tent};
 use super::ratio::{ratio_pixel, ratio_whole};
+use super::rows::{Rows, SampleRows};
 use super::simd::multiversion;
 use crate::cfa::{CfaTile, Channel};
 use crate::isa::Isa;
-use crate::planes::Plane;
 use std::ops::Range;
 
 /// The reference: normalised convolution of the `c` sites of `src` at (x, y).
-pub fn normconv_pixel(
-    src: &Plane<u16>,
+pub fn normconv_pixel<S: SampleRows + ?Sized>(
+    src: &S,
     tile: &CfaTile,
     c: Channel,
     tent: Tent,
@@ -48,8 +48,8 @@ pub fn normconv_pixel(
 /// `(sum k * sample, sum k)` over the `c` sites of the clamped window at (x, y); with `src`
 /// `None` only the weight sum (the normalisation) is computed.
 #[allow(clippy::too_many_arguments)]
-fn window_sums(
-    src: Option<&Plane<u16>>,
+fn window_sums<S: SampleRows + ?Sized>(
+    src: Option<&S>,
     width: usize,
     height: usize,
     tile: &CfaTile,
@@ -79,7 +79,13 @@ fn window_sums(
 
 /// The value of the nearest `c` site (growing square rings), for border pixels whose clamped
 /// window holds none; 0 if the plane has no such site at all.
-fn nearest_sample(src: &Plane<u16>, tile: &CfaTile, c: Channel, x: usize, y: usize) -> u16 {
+fn nearest_sample<S: SampleRows + ?Sized>(
+    src: &S,
+    tile: &CfaTile,
+    c: Channel,
+    x: usize,
+    y: usize,
+) -> u16 {
     let (w, h) = (src.width() as isize, src.height() as isize);
     for ring in 1..w.max(h) {
         for dy in -ring..=ring {
@@ -199,7 +205,8 @@ impl ClassRows {
                     continue;
                 };
                 for x in 0..width {
-                    let (_, den) = window_sums(None, width, height, &layout.tile, c, tent, x, y);
+                    let (_, den) =
+                        window_sums::<Rows>(None, width, height, &layout.tile, c, tent, x, y);
                     if den == 0 {
                         empty[key].push(x);
                     } else {
@@ -623,7 +630,7 @@ fn drive_rows(
     table: &ClassRows,
     c: Channel,
     tent: Tent,
-    sources: [Option<&Plane<u16>>; 2],
+    sources: [Option<&Rows>; 2],
     max: u16,
     rows: Range<usize>,
     out: &mut [u16],
@@ -738,7 +745,7 @@ pub fn normconv_rows(
     layout: &Layout,
     table: &ClassRows,
     c: Channel,
-    src: &Plane<u16>,
+    src: Rows,
     max: u16,
     rows: Range<usize>,
     keep_sites: bool,
@@ -751,7 +758,7 @@ pub fn normconv_rows(
         if keep_sites && tile.channel_at(x, y) == c {
             src.row(y)[x]
         } else {
-            normconv_pixel(src, tile, c, tent, x, y)
+            normconv_pixel(&src, tile, c, tent, x, y)
         }
     };
     let keep_all = if keep_sites { 0xFFFF } else { 0 };
@@ -760,7 +767,7 @@ pub fn normconv_rows(
         let (recip, mask, own) = (table.recip(c, key), table.mask(c, y), src.row(y));
         vfinish(isa, rows, weights, recip, mask, keep_all, own, orow);
     };
-    let sources = [Some(src), None];
+    let sources = [Some(&src), None];
     drive_rows(
         isa, table, c, tent, sources, max, rows, out, scratch, &pixel, &finish,
     );
@@ -1076,8 +1083,8 @@ pub fn restore_rows(
     layout: &Layout,
     table: &ClassRows,
     c: Channel,
-    raw: &Plane<u16>,
-    p_high: &Plane<u16>,
+    raw: Rows,
+    p_high: Rows,
     rows: Range<usize>,
     floor: u16,
     max: u16,
@@ -1087,8 +1094,8 @@ pub fn restore_rows(
     let tile = &layout.tile;
     let tent = layout.tents[c.index()];
     let pixel = |x: usize, y: usize| {
-        let cl = normconv_pixel(raw, tile, c, tent, x, y);
-        let pcl = normconv_pixel(p_high, tile, c, tent, x, y);
+        let cl = normconv_pixel(&raw, tile, c, tent, x, y);
+        let pcl = normconv_pixel(&p_high, tile, c, tent, x, y);
         ratio_pixel(p_high.row(y)[x], pcl, cl, floor, max)
     };
     let finish = |win: &Window, key: usize, y: usize, orow: &mut [u16]| {
@@ -1097,7 +1104,7 @@ pub fn restore_rows(
         let (recip, p) = (table.recip(c, key), p_high.row(y));
         restore_row(isa, ra, rb, k, recip, p, floor, max, orow);
     };
-    let sources = [Some(raw), Some(p_high)];
+    let sources = [Some(&raw), Some(&p_high)];
     drive_rows(
         isa, table, c, tent, sources, max, rows, out, scratch, &pixel, &finish,
     );

@@ -16,10 +16,15 @@
 //! [`Demosaicer::process`] writes into the caller's planes and allocates nothing (with
 //! `threads == 1`; see [`DemosaicConfig::threads`]).
 //!
-//! On one thread the default method runs band by band (filter, P_high, then the three colour
-//! restores of 64 rows), so the intermediate planes are read back from cache, and each kernel's
-//! ring of rows goes on from where the band above left it (no halo rows computed twice); with
-//! more threads each stage runs over all bands in parallel before the next.
+//! The default method (the paper's, without the median) runs band by band (filter, P_high,
+//! then the three colour restores of a few dozen rows), so the intermediate planes are read
+//! back from cache, and each kernel's ring of rows goes on from where the band above left it.
+//! On one thread the bands cover the frame; with more, the frame is split into one run of rows
+//! per thread, each taken band by band like the frame on one thread, with its own rings and its
+//! own copies of the filtered mosaic's and P_high's rows within reach above and below its run
+//! (computed again: 6 reach rows per run boundary), its own rows written straight into the
+//! shared planes (the row views of `rows.rs`). The staged methods (bilinear, the median) run
+//! each stage over all bands, in parallel with more threads, before the next.
 
 mod impulse;
 mod interp;
@@ -27,6 +32,7 @@ pub mod layout;
 pub mod median;
 mod ratio;
 pub mod reference;
+mod rows;
 mod simd;
 
 use crate::cfa::{CfaTile, Channel};
@@ -39,6 +45,7 @@ use interp::{normconv_rows, restore_rows, ClassRows, InterpScratch};
 use layout::Layout;
 use median::{median7_rows, Median7Scratch};
 use rayon::prelude::*;
+use rows::{Rows, RowsMut};
 use std::ops::Range;
 use std::str::FromStr;
 
@@ -126,11 +133,143 @@ struct Band {
     p_c_low: Vec<u16>,
 }
 
-/// Rows per band: 64 rows keep the halo a band recomputes (up to 2 x 3 rows of horizontal sums)
-/// under 10%, give rayon a dozen pieces of a 736-row frame to balance two to eight cores, and
-/// keep a band's rows of the filtered mosaic and P_high (2 x 64 x 2 B per column, 340 KB at
-/// 1320 columns) in L2 for the three colour passes that read them.
+/// Rows per band: the fused method makes a band's rows of the filtered mosaic and P_high
+/// (2 x 64 x 2 B per column, 340 KB at 1320 columns) just before the three colour passes that
+/// read them, which keeps them in L2; the staged methods' bands on more threads give rayon a
+/// dozen pieces of a 736-row frame to balance two to eight cores, and a band's halo (up to
+/// 2 x 3 rows of horizontal sums, the median's 6) stays under 10%.
 const BAND_ROWS: usize = 64;
+
+/// Rows per band of the fused method with more than one run: two threads' bands (filtered
+/// mosaic and P_high rows, 0.3 MB at 1920 columns and 32 rows) and rings (0.4 MB each) then
+/// share the last level; in callgrind's model of one 2 MiB last level, 64-row bands raised the
+/// 1080p frame's memory traffic on two threads from 32.4 to 40.4 MB (16 rows: 32.0).
+const RUN_BAND_ROWS: usize = 32;
+
+/// Runs of the fused method per thread: one, the fewest halos (each run computes again the
+/// 4 x reach rows of the filtered mosaic and 2 x reach rows of P_high around it).
+const RUNS_PER_THREAD: usize = 1;
+
+/// One run of the fused method: a span of output rows that one thread takes band by band
+/// (the serial algorithm on a part of the frame), with its own resuming scratch and its own
+/// copies of the rows of the filtered mosaic (`2 reach` rows each side) and of P_high (`reach`)
+/// that it needs from around its span; its own rows go straight into the shared planes.
+struct Run {
+    rows: Range<usize>,
+    /// [`BAND_ROWS`] for a single run, else [`RUN_BAND_ROWS`].
+    band_rows: usize,
+    /// The scratch of each class (by channel index): each goes on from the horizontal sums
+    /// the band above left in its ring.
+    interp: Vec<InterpScratch>,
+    /// The impulse filter's scratch (it goes on from the rows the band above left).
+    impulse: ImpulseScratch,
+    raw_above: Vec<u16>,
+    raw_below: Vec<u16>,
+    p_above: Vec<u16>,
+    p_below: Vec<u16>,
+}
+
+impl Run {
+    fn new(
+        rows: Range<usize>,
+        width: usize,
+        height: usize,
+        layout: &Layout,
+        impulse: &ImpulseRows,
+    ) -> Run {
+        let reach = layout.max_reach();
+        let above = |n: usize| vec![0; rows.start.min(n) * width];
+        let below = |n: usize| vec![0; (height - rows.end).min(n) * width];
+        let resuming = |_| InterpScratch::resuming(width, reach);
+        Run {
+            interp: (0..Channel::ALL.len()).map(resuming).collect(),
+            impulse: ImpulseScratch::resuming(impulse),
+            raw_above: above(2 * reach),
+            raw_below: below(2 * reach),
+            p_above: above(reach),
+            p_below: below(reach),
+            band_rows: if rows.len() == height {
+                BAND_ROWS
+            } else {
+                RUN_BAND_ROWS
+            },
+            rows,
+        }
+    }
+}
+
+/// What every run of one frame of the fused method reads.
+struct FusedFrame<'a> {
+    cfg: DemosaicConfig,
+    layout: &'a Layout,
+    phases: &'a ClassRows,
+    impulse: &'a ImpulseRows,
+    mosaic: &'a MosaicView<'a>,
+    max: u16,
+    filter: bool,
+    width: usize,
+    height: usize,
+}
+
+impl FusedFrame<'_> {
+    /// Runs `run` band by band: `raw` and `out` (R, G, B, P) are the run's rows of the filtered
+    /// mosaic and of the output planes.
+    fn run(&self, run: &mut Run, raw: &mut [u16], out: [&mut [u16]; 4]) {
+        let (cfg, layout, phases, max) = (self.cfg, self.layout, self.phases, self.max);
+        let (w, h, reach) = (self.width, self.height, layout.max_reach());
+        let Run {
+            rows,
+            band_rows,
+            interp,
+            impulse: ring,
+            raw_above,
+            raw_below,
+            p_above,
+            p_below,
+        } = run;
+        let rows = rows.clone();
+        let [r, g, b, p] = out;
+        // A new frame: the rings' sums are of the last one.
+        interp.iter_mut().for_each(InterpScratch::forget);
+        ring.forget();
+        let mut raw = RowsMut::new(w, h, rows.clone(), 2 * reach, raw_above, raw, raw_below);
+        let mut p = RowsMut::new(w, h, rows.clone(), reach, p_above, p, p_below);
+        let (mut raw_done, mut p_done) = (raw.first(), p.first());
+        for y0 in rows.clone().step_by(*band_rows) {
+            let band = y0..(y0 + *band_rows).min(rows.end);
+            let p_end = (band.end + reach).min(h);
+            let raw_end = (p_end + reach).min(h);
+            raw.fill(raw_done..raw_end, |span, out| {
+                let (m, table) = (self.mosaic, self.impulse);
+                impulse_rows(cfg.isa, m, layout, table, self.filter, span, out, ring);
+            });
+            raw_done = raw_end;
+            let raw = raw.rows();
+            p.fill(p_done..p_end, |span, out| {
+                let scratch = &mut interp[Channel::P.index()];
+                let c = Channel::P;
+                normconv_rows(
+                    cfg.isa, layout, phases, c, raw, max, span, true, out, scratch,
+                );
+            });
+            p_done = p_end;
+            let p = p.rows();
+            let own = (band.start - rows.start) * w..(band.end - rows.start) * w;
+            for (c, plane) in [
+                (Channel::R, &mut *r),
+                (Channel::G, &mut *g),
+                (Channel::B, &mut *b),
+            ] {
+                let out = &mut plane[own.clone()];
+                let (span, floor) = (band.clone(), cfg.ratio_floor);
+                let scratch = &mut interp[c.index()];
+                restore_rows(
+                    cfg.isa, layout, phases, c, raw, p, span, floor, max, out, scratch,
+                );
+            }
+        }
+    }
+}
 
 /// The demosaic stage, sized for one geometry and tile, owning all of its scratch.
 pub struct Demosaicer {
@@ -144,13 +283,10 @@ pub struct Demosaicer {
     raw: Plane<u16>,
     /// Interpolated planes before the median (only with [`Denoise::Median7`]).
     pre_median: Option<Rgbp<u16>>,
+    /// The staged methods' bands (empty for the fused method).
     bands: Vec<Band>,
-    /// On one thread, the fused method's scratch of each class (by channel index) for all
-    /// bands: each goes on from the horizontal sums the band above left in its ring.
-    serial: Vec<InterpScratch>,
-    /// On one thread, the impulse filter's scratch for all bands (it goes on from the rows
-    /// the band above left in its ring).
-    serial_impulse: ImpulseScratch,
+    /// The fused method's runs of rows, one per thread (empty for the staged methods).
+    runs: Vec<Run>,
     pool: Option<rayon::ThreadPool>,
 }
 
@@ -210,44 +346,41 @@ impl Demosaicer {
         let threads = config.threads.max(1);
         let layout = Layout::new(cfa)?;
         let impulse = ImpulseRows::new(&layout, width);
-        // Bands on one thread too for the fused method (`run` makes each band's filtered
-        // mosaic and P_high just ahead of its colour passes, which read them from cache). The
-        // staged methods keep one band on one thread: bands there would only add halo rows
-        // (the median's six per band).
         let fused = config.method == Method::Paper && config.denoise != Denoise::Median7;
-        let band_rows = if threads == 1 && !fused {
+        // The staged methods keep one band on one thread: bands there would only add halo
+        // rows (the median's six per band).
+        let band_rows = if threads == 1 {
             height
         } else {
             BAND_ROWS.min(height)
         };
-        // On one thread the fused method runs every band with the `serial` scratch below, so
-        // the bands' own interpolation and impulse scratch stay empty.
-        let serial_fused = threads == 1 && fused;
-        let band_width = if serial_fused { 0 } else { width };
-        let bands = (0..height)
-            .step_by(band_rows)
-            .map(|y0| Band {
-                rows: y0..(y0 + band_rows).min(height),
-                interp: InterpScratch::new(band_width, layout.max_reach()),
-                median: Median7Scratch::new(width),
-                impulse: if serial_fused {
-                    ImpulseScratch::unused()
-                } else {
-                    ImpulseScratch::new(&impulse)
-                },
-                p_c_low: vec![0; band_rows * width],
-            })
-            .collect();
-        let serial = if serial_fused {
-            let resuming = |_| InterpScratch::resuming(width, layout.max_reach());
-            (0..Channel::ALL.len()).map(resuming).collect()
+        let bands = if fused {
+            Vec::new()
+        } else {
+            (0..height)
+                .step_by(band_rows)
+                .map(|y0| Band {
+                    rows: y0..(y0 + band_rows).min(height),
+                    interp: InterpScratch::new(width, layout.max_reach()),
+                    median: Median7Scratch::new(width),
+                    impulse: ImpulseScratch::new(&impulse),
+                    p_c_low: vec![0; band_rows * width],
+                })
+                .collect()
+        };
+        // The fused method: runs of equal length (the last one shorter), so they are the
+        // planes' chunks of `run_rows` rows.
+        let runs = if fused {
+            let run_rows = height.div_ceil(threads * RUNS_PER_THREAD);
+            (0..height)
+                .step_by(run_rows)
+                .map(|y0| {
+                    let rows = y0..(y0 + run_rows).min(height);
+                    Run::new(rows, width, height, &layout, &impulse)
+                })
+                .collect()
         } else {
             Vec::new()
-        };
-        let serial_impulse = if serial_fused {
-            ImpulseScratch::resuming(&impulse)
-        } else {
-            ImpulseScratch::unused()
         };
         let pool = if threads > 1 && own_pool {
             Some(
@@ -270,8 +403,7 @@ impl Demosaicer {
             raw: Plane::new(width, height),
             pre_median: (config.denoise == Denoise::Median7).then(|| Rgbp::new(width, height)),
             bands,
-            serial,
-            serial_impulse,
+            runs,
             pool,
         })
     }
@@ -333,8 +465,7 @@ impl Demosaicer {
             raw,
             pre_median,
             bands,
-            serial,
-            serial_impulse,
+            runs,
             ..
         } = self;
         let (w, cfg) = (*w, *config);
@@ -342,60 +473,49 @@ impl Demosaicer {
         let filter = cfg.denoise == Denoise::Impulse;
 
         // Without a median between them, the paper method runs steps 2 (colour), 4 and 5 fused
-        // per colour below; stage 2 then only builds P_high.
+        // per colour.
         let fused = cfg.method == Method::Paper && pre_median.is_none();
 
-        // On one thread the fused method runs band by band: each band's rows of the filtered
-        // mosaic and of P_high are made just ahead of its colour passes (their reach below the
-        // band) and read back from cache, instead of three whole-plane passes with the planes
-        // streamed from memory between them. The same rows and kernels as the staged order.
-        if fused && !parallel {
+        // The fused method runs band by band in each run of rows (one run on one thread, one
+        // per thread otherwise): each band's rows of the filtered mosaic and of P_high are made
+        // just ahead of its colour passes (their reach below the band) and read back from
+        // cache, instead of three whole-plane passes with the planes streamed from memory
+        // between them. The same rows and kernels as the staged order.
+        if fused {
             let h = raw.height();
-            let reach = layout.max_reach();
-            let (mut raw_done, mut p_done) = (0, 0);
+            let chunk = runs[0].rows.len() * w;
             let [r, g, b, p] = &mut out.planes;
-            // A new frame: the rings' sums are of the last one.
-            serial.iter_mut().for_each(InterpScratch::forget);
-            serial_impulse.forget();
-            for band in bands.iter_mut() {
-                let p_end = (band.rows.end + reach).min(h);
-                let raw_end = (p_end + reach).min(h);
-                let raw_rows = &mut raw.data_mut()[raw_done * w..raw_end * w];
-                let span = raw_done..raw_end;
-                let scratch = &mut *serial_impulse;
-                impulse_rows(
-                    cfg.isa, mosaic, layout, impulse, filter, span, raw_rows, scratch,
-                );
-                raw_done = raw_end;
-                let raw: &Plane<u16> = raw;
-                let p_rows = &mut p.data_mut()[p_done * w..p_end * w];
-                let (span, scratch) = (p_done..p_end, &mut serial[Channel::P.index()]);
-                normconv_rows(
-                    cfg.isa,
-                    layout,
-                    phases,
-                    Channel::P,
-                    raw,
-                    max,
-                    span,
-                    true,
-                    p_rows,
-                    scratch,
-                );
-                p_done = p_end;
-                let p: &Plane<u16> = p;
-                let (y0, y1) = (band.rows.start * w, band.rows.end * w);
-                for (c, plane) in [
-                    (Channel::R, &mut *r),
-                    (Channel::G, &mut *g),
-                    (Channel::B, &mut *b),
-                ] {
-                    let rows = &mut plane.data_mut()[y0..y1];
-                    let (span, floor) = (band.rows.clone(), cfg.ratio_floor);
-                    let scratch = &mut serial[c.index()];
-                    restore_rows(
-                        cfg.isa, layout, phases, c, raw, p, span, floor, max, rows, scratch,
-                    );
+            let planes = [raw, r, g, b, p].map(|p| p.data_mut());
+            let ctx = FusedFrame {
+                cfg,
+                layout,
+                phases,
+                impulse,
+                mosaic,
+                max,
+                filter,
+                width: w,
+                height: h,
+            };
+            let [raw, r, g, b, p] = planes;
+            if parallel {
+                runs.par_iter_mut()
+                    .zip(raw.par_chunks_mut(chunk))
+                    .zip(r.par_chunks_mut(chunk))
+                    .zip(g.par_chunks_mut(chunk))
+                    .zip(b.par_chunks_mut(chunk))
+                    .zip(p.par_chunks_mut(chunk))
+                    .for_each(|(((((run, raw), r), g), b), p)| ctx.run(run, raw, [r, g, b, p]));
+            } else {
+                for (((((run, raw), r), g), b), p) in runs
+                    .iter_mut()
+                    .zip(raw.chunks_mut(chunk))
+                    .zip(r.chunks_mut(chunk))
+                    .zip(g.chunks_mut(chunk))
+                    .zip(b.chunks_mut(chunk))
+                    .zip(p.chunks_mut(chunk))
+                {
+                    ctx.run(run, raw, [r, g, b, p]);
                 }
             }
             return;
@@ -415,6 +535,7 @@ impl Demosaicer {
             )
         });
 
+        // The staged order (bilinear, or the median between steps 3 and 4), band by band.
         // Stage 2: P_high (own sites kept) and C_low of each colour, into the output planes or,
         // when a median follows, into the pre-median planes.
         {
@@ -422,8 +543,7 @@ impl Demosaicer {
                 Some(pre) => pre,
                 None => &mut *out,
             };
-            let classes: &[Channel] = if fused { &[Channel::P] } else { &Channel::ALL };
-            for &c in classes {
+            for c in Channel::ALL {
                 let plane = interp_target.plane_mut(c).data_mut();
                 for_bands(parallel, bands, plane, w, |band, rows| {
                     let keep = c == Channel::P;
@@ -433,7 +553,7 @@ impl Demosaicer {
                         layout,
                         phases,
                         c,
-                        raw,
+                        Rows::of(raw),
                         max,
                         r,
                         keep,
@@ -460,21 +580,7 @@ impl Demosaicer {
             }
         }
 
-        // Stages 2 (colour), 4 and 5 fused: C_low and P_c,low over the same sites, then the ratio.
-        if fused {
-            let [r, g, b, p] = &mut out.planes;
-            let p: &Plane<u16> = p;
-            // One task per band for all three colours: one barrier instead of three.
-            for_bands3(parallel, bands, [r, g, b], w, |band, planes| {
-                for (c, rows) in Channel::COLOURS.into_iter().zip(planes) {
-                    let (r, floor) = (band.rows.clone(), cfg.ratio_floor);
-                    let scratch = &mut band.interp;
-                    restore_rows(
-                        cfg.isa, layout, phases, c, raw, p, r, floor, max, rows, scratch,
-                    )
-                }
-            });
-        } else if cfg.method == Method::Paper {
+        if cfg.method == Method::Paper {
             // Stages 4-5 after the median: P_c,low from P_high at the c sites, then the ratio.
             let [r, g, b, p] = &mut out.planes;
             let p: &Plane<u16> = p;
@@ -487,7 +593,7 @@ impl Demosaicer {
                         layout,
                         phases,
                         c,
-                        p,
+                        Rows::of(p),
                         max,
                         band.rows.clone(),
                         false,
@@ -498,38 +604,6 @@ impl Demosaicer {
                     ratio::ratio_row(cfg.isa, p_rows, pcl, rows, cfg.ratio_floor, max);
                 });
             }
-        }
-    }
-}
-
-/// Like [`for_bands`] with the band's rows of three planes at once.
-fn for_bands3<F>(
-    parallel: bool,
-    bands: &mut [Band],
-    planes: [&mut Plane<u16>; 3],
-    width: usize,
-    f: F,
-) where
-    F: Fn(&mut Band, [&mut [u16]; 3]) + Sync,
-{
-    let chunk = bands[0].rows.len() * width;
-    let [a, b, c] = planes;
-    let (a, b, c) = (a.data_mut(), b.data_mut(), c.data_mut());
-    if parallel {
-        bands
-            .par_iter_mut()
-            .zip(a.par_chunks_mut(chunk))
-            .zip(b.par_chunks_mut(chunk))
-            .zip(c.par_chunks_mut(chunk))
-            .for_each(|(((band, a), b), c)| f(band, [a, b, c]));
-    } else {
-        for (((band, a), b), c) in bands
-            .iter_mut()
-            .zip(a.chunks_mut(chunk))
-            .zip(b.chunks_mut(chunk))
-            .zip(c.chunks_mut(chunk))
-        {
-            f(band, [a, b, c]);
         }
     }
 }

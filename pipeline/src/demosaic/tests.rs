@@ -119,6 +119,58 @@ fn every_isa_equals_the_per_pixel_reference_on_random_mosaics() {
     }
 }
 
+/// The fused method's runs (one per thread, each band by band with its own halo rows of the
+/// filtered mosaic and P_high) against the per-pixel reference on frames of several bands per
+/// run, on every ISA and 1-4 threads: all four planes bit for bit, on the second of two
+/// different mosaics (the resuming rings must forget the first). Heights where the runs end
+/// mid-band and mid-tile, and one where a run is shorter than the halo.
+#[test]
+fn runs_on_every_thread_count_equal_the_per_pixel_reference() {
+    for (w, h) in [(72, 400), (68, 268), (40, 12)] {
+        for name in ["SCF1WGWR", "RGBP"] {
+            let tile = CfaTile::parse(name).unwrap();
+            let mut rng = Rng::new((w * h) as u64 + 7);
+            let first: Vec<u16> = (0..w * h).map(|_| rng.below(4096)).collect();
+            let data: Vec<u16> = (0..w * h).map(|_| rng.below(4096)).collect();
+            let m0 = MosaicView::new(&first, w, h, w, 12, 100, 4000).unwrap();
+            let m = MosaicView::new(&data, w, h, w, 12, 100, 4000).unwrap();
+            for denoise in [Denoise::Impulse, Denoise::None] {
+                let cfg = DemosaicConfig {
+                    denoise,
+                    ..Default::default()
+                };
+                let want = reference::demosaic(&m, tile, &cfg).unwrap();
+                for isa in Isa::all_supported() {
+                    for threads in 1..=4 {
+                        let cfg = DemosaicConfig {
+                            isa,
+                            threads,
+                            ..cfg
+                        };
+                        let mut d = Demosaicer::new(w, h, tile, cfg).unwrap();
+                        let mut got = Rgbp::new(w, h);
+                        d.process(&m0, &mut got).unwrap();
+                        d.process(&m, &mut got).unwrap();
+                        for c in Channel::ALL {
+                            let (g, r) = (got.plane(c).data(), want.plane(c).data());
+                            if let Some(i) = (0..g.len()).find(|&i| g[i] != r[i]) {
+                                panic!(
+                                    "{w}x{h} {name} {denoise:?} {isa} t{threads} {c:?}: \
+                                     pixel ({}, {}) is {} but the reference says {}",
+                                    i % w,
+                                    i / w,
+                                    g[i],
+                                    r[i]
+                                );
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
 /// The horizontal sums run in u16 lanes only where they cannot overflow (12-bit data above);
 /// 14-bit data takes the u16 path at reach 1 and the u32 path at reach 2, 16-bit data the u32
 /// path everywhere. Both must still be the reference's bits.
@@ -470,5 +522,36 @@ fn impulse_rows_equal_impulse_pixel_at_every_width_and_height() {
                 }
             }
         }
+    }
+}
+
+/// The demosaic alone at 1920x1080 for callgrind's cache simulation (memory traffic per frame):
+/// `MESOPIC_PROBE_THREADS` threads (default 2), `MESOPIC_PROBE_FRAMES` frames (default 3); the
+/// traffic of a frame is the difference of two runs with different frame counts.
+#[test]
+#[ignore = "for callgrind --cache-sim; does no timing and checks nothing"]
+fn traffic_probe_1920x1080() {
+    let env = |name: &str, default: usize| {
+        std::env::var(name)
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(default)
+    };
+    let (threads, frames) = (
+        env("MESOPIC_PROBE_THREADS", 2),
+        env("MESOPIC_PROBE_FRAMES", 3),
+    );
+    let (w, h) = (1920, 1080);
+    let mut rng = Rng::new(5);
+    let data: Vec<u16> = (0..w * h).map(|_| rng.below(4096)).collect();
+    let m = MosaicView::new(&data, w, h, w, 12, 64, 4095).unwrap();
+    let cfg = DemosaicConfig {
+        threads,
+        ..Default::default()
+    };
+    let mut d = Demosaicer::new(w, h, CfaTile::default(), cfg).unwrap();
+    let mut out = Rgbp::new(w, h);
+    for _ in 0..frames {
+        d.process(&m, &mut out).unwrap();
     }
 }
