@@ -77,7 +77,7 @@ struct Job<'a, 'b> {
 
 /// Adds the time since `*t` to `acc` and restarts `*t` (nothing when the pass is not timed).
 /// Why per row: the three parts interleave row by row; a clock read is about 25 ns (the TSC
-/// through the vDSO), so three a row cost 0.1 ns per pixel of a 1320-pixel row.
+/// through the vDSO), so three a row cost under 0.1 ns per pixel of a 1320-pixel row.
 #[inline(always)]
 fn lap(t: &mut Option<Instant>, acc: &mut u64) {
     if let Some(t0) = t {
