@@ -16,6 +16,10 @@ pub enum Isa {
     /// x86_64 AVX2 with FMA (256-bit lanes; the kernels use both, and every CPU with AVX2
     /// since Haswell and Zen has FMA).
     Avx2,
+    /// x86_64 AVX-512 (F, BW, DQ and VL) on top of AVX2 and FMA (512-bit lanes). The kernels
+    /// that have a 512-bit copy run it; every other kernel runs its AVX2 copy
+    /// ([`Isa::without_avx512`]).
+    Avx512,
     /// aarch64 NEON (128-bit lanes; always present on aarch64).
     Neon,
 }
@@ -25,6 +29,9 @@ impl Isa {
     pub fn detect() -> Isa {
         #[cfg(target_arch = "x86_64")]
         {
+            if Isa::Avx512.is_supported() {
+                return Isa::Avx512;
+            }
             if Isa::Avx2.is_supported() {
                 return Isa::Avx2;
             }
@@ -51,6 +58,14 @@ impl Isa {
                 std::arch::is_x86_feature_detected!("avx2")
                     && std::arch::is_x86_feature_detected!("fma")
             }
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => {
+                Isa::Avx2.is_supported()
+                    && std::arch::is_x86_feature_detected!("avx512f")
+                    && std::arch::is_x86_feature_detected!("avx512bw")
+                    && std::arch::is_x86_feature_detected!("avx512dq")
+                    && std::arch::is_x86_feature_detected!("avx512vl")
+            }
             #[cfg(target_arch = "aarch64")]
             Isa::Neon => true,
             #[allow(unreachable_patterns)]
@@ -60,7 +75,7 @@ impl Isa {
 
     /// Every instruction set this CPU supports, scalar first (for tests and benchmarks).
     pub fn all_supported() -> impl Iterator<Item = Isa> {
-        [Isa::Scalar, Isa::Sse41, Isa::Avx2, Isa::Neon]
+        [Isa::Scalar, Isa::Sse41, Isa::Avx2, Isa::Avx512, Isa::Neon]
             .into_iter()
             .filter(|i| i.is_supported())
     }
@@ -71,7 +86,17 @@ impl Isa {
             Isa::Scalar => "scalar",
             Isa::Sse41 => "sse4.1",
             Isa::Avx2 => "avx2",
+            Isa::Avx512 => "avx512",
             Isa::Neon => "neon",
+        }
+    }
+
+    /// The set a kernel without a 512-bit copy runs: [`Isa::Avx2`] for [`Isa::Avx512`], `self`
+    /// otherwise. Kernels dispatch on this, so each needs no arm of its own for AVX-512.
+    pub fn without_avx512(self) -> Isa {
+        match self {
+            Isa::Avx512 => Isa::Avx2,
+            other => other,
         }
     }
 
@@ -82,10 +107,11 @@ impl Isa {
             "scalar" => Isa::Scalar,
             "sse4.1" | "sse41" => Isa::Sse41,
             "avx2" => Isa::Avx2,
+            "avx512" => Isa::Avx512,
             "neon" => Isa::Neon,
             other => {
                 return Err(format!(
-                    "unknown instruction set {other:?}; expected auto, scalar, sse4.1, avx2 or neon"
+                    "unknown instruction set {other:?}; expected auto, scalar, sse4.1, avx2, avx512 or neon"
                 ))
             }
         };
@@ -122,6 +148,8 @@ mod tests {
         for isa in Isa::all_supported() {
             assert_eq!(Isa::parse(isa.name()), Ok(isa));
         }
+        assert_eq!(Isa::Avx512.without_avx512(), Isa::Avx2);
+        assert_eq!(Isa::Neon.without_avx512(), Isa::Neon);
         assert!(Isa::parse("mmx")
             .unwrap_err()
             .contains("unknown instruction set"));

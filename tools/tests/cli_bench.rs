@@ -69,7 +69,7 @@ fn json_has_the_contract_zero_allocations_and_stages_that_add_up() {
     assert_eq!(v["frames"], 5);
     assert_eq!(v["exposures"], 3);
     assert!(v["threads"].as_u64().unwrap() >= 1);
-    assert!(["scalar", "sse4.1", "avx2", "neon"].contains(&v["isa"].as_str().unwrap()));
+    assert!(["scalar", "sse4.1", "avx2", "avx512", "neon"].contains(&v["isa"].as_str().unwrap()));
     assert_eq!(num(&v, "allocations_per_frame"), 0.0, "{v}");
     // A 320x184 pipeline plus the binary: more than a few MiB, far less than a GiB.
     let rss = num(&v, "peak_rss_mib");

@@ -676,7 +676,7 @@ pub fn impulse_rows(
             continue;
         }
         #[cfg(target_arch = "x86_64")]
-        if let (Isa::Avx2, Some(phase)) = (isa, &table.phase) {
+        if let (Isa::Avx2, Some(phase)) = (isa.without_avx512(), &table.phase) {
             if isa.is_supported() {
                 // SAFETY: AVX2 is present (checked above); `phase` is Some, so the scratch and
                 // width fit the phase kernel.
@@ -727,7 +727,7 @@ pub fn impulse_rows(
             }
             let (o, s) = (&mut orow[span.clone()], &sel[span.clone()]);
             #[cfg(target_arch = "x86_64")]
-            if isa == Isa::Avx2 && o.len() >= L && isa.is_supported() {
+            if isa.without_avx512() == Isa::Avx2 && o.len() >= L && isa.is_supported() {
                 macro_rules! by_count {
                     ($($k:literal)*) => {
                         match k {

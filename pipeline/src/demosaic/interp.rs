@@ -441,7 +441,7 @@ fn vfinish(
     out: &mut [u16],
 ) {
     #[cfg(target_arch = "x86_64")]
-    if isa == Isa::Avx2
+    if isa.without_avx512() == Isa::Avx2
         && out.len() >= L
         && isa.is_supported()
         && std::arch::is_x86_feature_detected!("fma")
@@ -582,7 +582,7 @@ mod x86 {
 /// [`narrow_sums`] holds for the samples of `src`).
 fn hsum(isa: Isa, r: usize, narrow: bool, src: &[u16], mask: &[u16], out: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
-    if narrow && isa == Isa::Avx2 && isa.is_supported() {
+    if narrow && isa.without_avx512() == Isa::Avx2 && isa.is_supported() {
         // SAFETY: AVX2 is present (checked above); the kernel checks its own bounds.
         let x = unsafe {
             match r {
@@ -876,7 +876,7 @@ fn restore_row(
     out: &mut [u16],
 ) {
     #[cfg(target_arch = "x86_64")]
-    if isa == Isa::Avx2
+    if isa.without_avx512() == Isa::Avx2
         && out.len() >= L
         && isa.is_supported()
         && std::arch::is_x86_feature_detected!("fma")

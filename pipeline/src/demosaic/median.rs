@@ -125,7 +125,11 @@ pub fn median7_rows(
     if scratch.width < w {
         *scratch = Median7Scratch::new(w);
     }
-    let isa = if isa.is_supported() { isa } else { Isa::Scalar };
+    let isa = if isa.is_supported() {
+        isa.without_avx512()
+    } else {
+        Isa::Scalar
+    };
     // SAFETY (all arms): `isa` is supported by this CPU (checked above), and the scratch fits `w`.
     match isa {
         #[cfg(target_arch = "x86_64")]

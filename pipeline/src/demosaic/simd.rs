@@ -33,6 +33,8 @@ macro_rules! multiversion {
             #[allow(clippy::too_many_arguments)]
             unsafe fn neon($($arg: $ty),*) { generic($($arg),*) }
 
+            // No 512-bit copy: AVX-512 CPUs run the AVX2 one.
+            let isa = isa.without_avx512();
             match isa {
                 // SAFETY: each arm first checks (a cached atomic load) that the CPU has the
                 // feature, and the bodies are safe Rust: the features change code generation.

@@ -536,6 +536,8 @@ fn indices(
     compiled_for!(sse41, "x86_64", "sse4.1");
     compiled_for!(neon, "aarch64", "neon");
 
+    // No 512-bit copy: AVX-512 CPUs run the AVX2 one.
+    let isa = isa.without_avx512();
     match isa {
         // SAFETY: each arm first checks that the CPU has the feature (a cached atomic load);
         // the body is safe Rust: the feature changes only code generation.

@@ -452,7 +452,7 @@ fn check_plane_size(
 
 /// Runs one band with the instruction set `isa` (checked supported by [`HdrMerger::with_isa`]).
 fn run_job_isa(isa: Isa, job: &mut Job<'_>, inp: &Inputs<'_>, s: &mut MergeScratch) {
-    match isa {
+    match isa.without_avx512() {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: `with_isa` only stores an Isa that `is_supported` on this CPU.
         Isa::Avx2 => unsafe { x86::run_job_avx2(job, inp, s) },

@@ -689,7 +689,8 @@ fn merge_lmsr_matches_the_scalar_reference_on_every_isa_and_window_length() {
                 .unwrap();
             for isa in Isa::all_supported() {
                 let got = run(isa);
-                let fma = isa == Isa::Avx2 && std::ptr::eq(resp, &linear) && len <= 4;
+                let fma =
+                    isa.without_avx512() == Isa::Avx2 && std::ptr::eq(resp, &linear) && len <= 4;
                 if fma {
                     let worst = lmsr_error(&t, &rgbp, &got.0, &got.1, &want.0, &want.1);
                     eprintln!("{isa} len {len}: worst difference {worst:.3} of the bound");

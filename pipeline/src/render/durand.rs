@@ -683,7 +683,10 @@ fn slice_gains(
     out: &mut [f32],
 ) {
     #[cfg(target_arch = "x86_64")]
-    if isa == Isa::Avx2 && isa.is_supported() && std::arch::is_x86_feature_detected!("fma") {
+    if isa.without_avx512() == Isa::Avx2
+        && isa.is_supported()
+        && std::arch::is_x86_feature_detected!("fma")
+    {
         // SAFETY: the CPU has AVX2 and FMA (checked); the bounds are the caller's
         // `slice_fits`.
         unsafe { slice_gains_avx2(k, slice, col_lo, col_off, col_w, exp2, log, out) };

@@ -2460,7 +2460,7 @@ unsafe fn finish_rgb8_avx2(
 /// The encoder on one row with `isa` (any but scalar; see [`encode_rows_auto`]).
 pub(crate) fn encode_rows(isa: Isa, enc: &super::encode::Encoder, lin: &[f32], out: &mut [u8]) {
     #[cfg(target_arch = "x86_64")]
-    if isa == Isa::Avx2 && isa.is_supported() {
+    if isa.without_avx512() == Isa::Avx2 && isa.is_supported() {
         // SAFETY: the CPU has AVX2 (checked).
         unsafe { encode_rows_avx2(enc, lin, out) };
         return;
@@ -2497,6 +2497,7 @@ pub(crate) fn finish_rgb8(
     out: &mut [u8],
 ) -> u64 {
     let w = inp.mask.len();
+    let isa = isa.without_avx512();
     match isa {
         Isa::Scalar => {
             let mut saturated = 0;

@@ -263,6 +263,8 @@ macro_rules! multiversion {
             #[allow(clippy::too_many_arguments)]
             unsafe fn neon($($arg: $ty),*) $(-> $ret)? { generic($($arg),*) }
 
+            // Kernels of these macros have no 512-bit copy: AVX-512 CPUs run the AVX2 one.
+            let isa = isa.without_avx512();
             match isa {
                 // SAFETY: each arm first checks (a cached atomic load) that the CPU has the
                 // feature, and the bodies are safe Rust: the features change code generation.
@@ -311,6 +313,8 @@ macro_rules! multiversion_ops {
                 generic::<$crate::render::simd::Neon>($($arg),*)
             }
 
+            // Kernels of these macros have no 512-bit copy: AVX-512 CPUs run the AVX2 one.
+            let isa = isa.without_avx512();
             match isa {
                 // SAFETY: as in `multiversion!`; the AVX2 copy also needs FMA (every AVX2 CPU
                 // made has it; one without runs the SSE4.1 copy).

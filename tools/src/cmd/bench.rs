@@ -107,8 +107,9 @@ pub struct BenchArgs {
     /// Worker threads (default: all cores).
     #[arg(long, value_name = "N")]
     pub threads: Option<usize>,
-    /// Instruction set of the SIMD kernels: auto, scalar (the reference kernels), sse4.1, avx2
-    /// or neon.
+    /// Instruction set of the SIMD kernels: auto, scalar (the reference kernels), sse4.1, avx2,
+    /// avx512 (AVX-512 F/BW/DQ/VL: the kernels with a 512-bit copy run it, the others their
+    /// AVX2 copy; auto picks it where the CPU has it) or neon.
     #[arg(long, default_value = "auto", value_name = "ISA")]
     pub isa: String,
     /// Demosaic denoiser: impulse (the default), median7 (the paper's 7x7 median) or none.

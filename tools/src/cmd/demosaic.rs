@@ -48,7 +48,7 @@ pub struct DemosaicArgs {
     #[arg(long, value_name = "DN")]
     pub white_level: Option<u16>,
     /// Instruction set of the kernels: auto, scalar (the per-pixel reference), sse4.1, avx2,
-    /// neon.
+    /// avx512 (the demosaic has no 512-bit copy: it runs the AVX2 one), neon.
     #[arg(long, default_value = "auto", value_name = "ISA")]
     pub isa: String,
     /// Worker threads (default: all cores).
