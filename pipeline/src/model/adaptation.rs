@@ -634,10 +634,11 @@ impl GoalHistogram {
                 ),
             ));
         }
+        // Two plain loops (the bins, then their sum), each of which vectorises.
         for (b, &c) in self.bins.iter_mut().zip(&counts[..n]) {
             *b += c;
-            self.counted += u64::from(c);
         }
+        self.counted += counts[..n].iter().map(|&c| u64::from(c)).sum::<u64>();
         self.saturated += u64::from(counts[n]);
         self.zeros += u64::from(counts[n + 1]);
         Ok(())

@@ -337,23 +337,37 @@ impl GoalCounter {
     }
 
     /// Resets `cones` and `rods` to the counts of the bands lent by [`GoalCounter::bands`].
+    ///
+    /// The bands' counts are first summed into the first band's (plain `u32` adds over whole
+    /// arrays, which vectorise; no count can overflow: a frame has fewer than 2^32 samples),
+    /// and each histogram takes one array: adding every band's two copies to the histograms
+    /// one by one had cost 100 us a frame at two threads (8 bands, 1320x736), 22 us at one.
     pub(crate) fn finish(
-        &self,
+        &mut self,
         cones: &mut GoalHistogram,
         rods: &mut GoalHistogram,
     ) -> Result<(), PipelineError> {
         cones.reset();
         rods.reset();
-        for counts in self.counts.chunks(2 * (self.cone_len + self.rod_len)) {
-            let (c, r) = counts.split_at(2 * self.cone_len);
-            for copy in c.chunks(self.cone_len) {
-                cones.add_counts(copy)?;
-            }
-            for copy in r.chunks(self.rod_len) {
-                rods.add_counts(copy)?;
-            }
+        let stride = 2 * (self.cone_len + self.rod_len);
+        let (first, rest) = self.counts.split_at_mut(stride);
+        for band in rest.chunks_exact(stride) {
+            add_into(first, band);
         }
-        Ok(())
+        let (c, r) = first.split_at_mut(2 * self.cone_len);
+        let (c0, c1) = c.split_at_mut(self.cone_len);
+        add_into(c0, c1);
+        let (r0, r1) = r.split_at_mut(self.rod_len);
+        add_into(r0, r1);
+        cones.add_counts(c0)?;
+        rods.add_counts(r0)
+    }
+}
+
+/// `dst[i] += src[i]` over the shorter of the two.
+fn add_into(dst: &mut [u32], src: &[u32]) {
+    for (d, &s) in dst.iter_mut().zip(src) {
+        *d += s;
     }
 }
 
