@@ -781,21 +781,19 @@ impl ToneMap for Durand {
                 let idx = &mut job.idx[..sw];
                 let row_off = (yi * gx * gz * 2) as u32;
                 splat_cells(isa, row, col_off, row_off, lo, inv_r, zmax, trash, idx);
-                // Neighbouring samples mostly fall into the same cell: add runs in registers
-                // and write a cell once per run (a read-modify-write per sample would chain
-                // every add through memory). Samples that take no part go to the trash slot.
-                let (mut cell, mut sum, mut start) = (trash as usize, 0.0f32, 0usize);
-                for (k, (&i, &v)) in idx.iter().zip(row).enumerate() {
+                // One read-modify-write per sample, with no branch: adding runs of samples
+                // in registers and writing a cell once per run (as first written) paid a
+                // branch per sample that mispredicted on a third of them (the samples of a
+                // textured scene change cell every 2-3 samples: 20k mispredictions a frame
+                // at 1320x736, callgrind's branch simulation), more than the adds chained
+                // through memory cost. Samples that take no part go to the trash slot.
+                for (&i, &v) in idx.iter().zip(row) {
                     let i = i as usize;
-                    if i != cell {
-                        job.grid[cell] += sum;
-                        job.grid[cell + 1] += (k - start) as f32;
-                        (cell, sum, start) = (i, 0.0, k);
-                    }
-                    sum += v;
+                    // One bounds check for the pair (the slice's length is then known).
+                    let cell = &mut job.grid[i..i + 2];
+                    cell[0] += v;
+                    cell[1] += 1.0;
                 }
-                job.grid[cell] += sum;
-                job.grid[cell + 1] += (idx.len() - start) as f32;
             }
         });
         drop(jobs);
