@@ -52,6 +52,8 @@ use crate::radiance::window::{ExposureWindow, MAX_EXPOSURES};
 
 #[cfg(target_arch = "x86_64")]
 mod all_channels;
+#[cfg(target_arch = "x86_64")]
+mod all_channels_avx512;
 
 /// Pixels per inner-loop chunk. Why 768: each chunk pays about 1000 instructions of slicing
 /// and dispatch for its 4 channels, which at 256 pixels had cost 4 instructions per pixel
@@ -452,16 +454,19 @@ fn check_plane_size(
 
 /// Runs one band with the instruction set `isa` (checked supported by [`HdrMerger::with_isa`]).
 fn run_job_isa(isa: Isa, job: &mut Job<'_>, inp: &Inputs<'_>, s: &mut MergeScratch) {
-    match isa.without_avx512() {
+    match isa {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: `with_isa` only stores an Isa that `is_supported` on this CPU.
+        Isa::Avx512 => unsafe { x86::run_job_avx512(job, inp, s) },
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: as above.
         Isa::Avx2 => unsafe { x86::run_job_avx2(job, inp, s) },
         #[cfg(target_arch = "x86_64")]
         // SAFETY: as above.
         Isa::Sse41 => unsafe { x86::run_job_sse41(job, inp, s) },
         // Scalar is the reference: the same source compiled for the baseline target (on
         // aarch64 that already includes NEON, so `Neon` runs it too).
-        _ => run_job(job, inp, s, false),
+        _ => run_job(job, inp, s, RowKernel::Chunks),
     }
 }
 
@@ -469,25 +474,44 @@ fn run_job_isa(isa: Isa, job: &mut Job<'_>, inp: &Inputs<'_>, s: &mut MergeScrat
 mod x86 {
     //! The same kernels compiled with wider vectors. No `mul_add` is written anywhere, and
     //! Rust never contracts `a * b + c` on its own, so every version gives the same bits.
-    use super::{run_job, Inputs, Job, MergeScratch};
+    //! The AVX-512 copy runs the AVX2 code but for the all-channel rows.
+    use super::{run_job, Inputs, Job, MergeScratch, RowKernel};
+
+    #[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,avx2,fma")]
+    pub(super) unsafe fn run_job_avx512(job: &mut Job<'_>, inp: &Inputs<'_>, s: &mut MergeScratch) {
+        run_job(job, inp, s, RowKernel::Avx512)
+    }
 
     #[target_feature(enable = "avx2")]
     pub(super) unsafe fn run_job_avx2(job: &mut Job<'_>, inp: &Inputs<'_>, s: &mut MergeScratch) {
-        run_job(job, inp, s, true)
+        run_job(job, inp, s, RowKernel::Avx2)
     }
 
     #[target_feature(enable = "sse4.1")]
     pub(super) unsafe fn run_job_sse41(job: &mut Job<'_>, inp: &Inputs<'_>, s: &mut MergeScratch) {
-        run_job(job, inp, s, false)
+        run_job(job, inp, s, RowKernel::Chunks)
     }
 }
 
-/// Merges one band, chunk by chunk. `avx2`: the CPU has AVX2 (true from `run_job_avx2`
-/// only), so a chunk of linear channels with the matrix takes `all_channels` (x86_64).
+/// Which kernel merges a row that `all_channels::applies` to (x86_64).
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum RowKernel {
+    /// The portable chunks, channel by channel.
+    Chunks,
+    /// `all_channels` (only from `run_job_avx2`: the CPU has AVX2 and FMA).
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+    Avx2,
+    /// `all_channels_avx512` (only from `run_job_avx512`: the CPU has AVX-512 F/BW/DQ/VL).
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+    Avx512,
+}
+
+/// Merges one band, row by row: a row that `all_channels::applies` to with the `kernel`'s
+/// row kernel (x86_64), the others chunk by chunk.
 #[inline(always)]
-fn run_job(job: &mut Job<'_>, inp: &Inputs<'_>, scratch: &mut MergeScratch, avx2: bool) {
+fn run_job(job: &mut Job<'_>, inp: &Inputs<'_>, scratch: &mut MergeScratch, kernel: RowKernel) {
     #[cfg(not(target_arch = "x86_64"))]
-    let _ = avx2;
+    let _ = kernel;
     let w = inp.width;
     let rows = job.mask.len() / w;
     let MergeScratch {
@@ -498,15 +522,22 @@ fn run_job(job: &mut Job<'_>, inp: &Inputs<'_>, scratch: &mut MergeScratch, avx2
     for r in 0..rows {
         let y = job.y0 + r;
         #[cfg(target_arch = "x86_64")]
-        if let (true, Some(k)) = (avx2, all_channels::applies(inp)) {
+        if let (true, Some(k)) = (kernel != RowKernel::Chunks, all_channels::applies(inp)) {
             let o = r * w;
             let out = job.out.each_mut().map(|p| &mut p[o..o + w]);
             let lum = job.lum.as_deref_mut().map(|l| &mut l[o..o + w]);
             let mask = &mut job.mask[o..o + w];
-            // SAFETY: `avx2` is only true in `run_job_avx2`, reached with `Isa::Avx2`, which
-            // `with_isa` admits only on a CPU with AVX2 and FMA.
-            job.saturated +=
-                unsafe { all_channels::merge_row(inp, k, y, out, lum, mask, &mut flags[0]) };
+            let fl = &mut flags[0];
+            // SAFETY: `RowKernel::Avx2` comes only from `run_job_avx2`, reached with
+            // `Isa::Avx2`, `RowKernel::Avx512` only from `run_job_avx512`, reached with
+            // `Isa::Avx512`; `with_isa` admits each only on a CPU that has it.
+            job.saturated += unsafe {
+                if kernel == RowKernel::Avx512 {
+                    all_channels_avx512::merge_row(inp, k, y, out, lum, mask, fl)
+                } else {
+                    all_channels::merge_row(inp, k, y, out, lum, mask, fl)
+                }
+            };
             continue;
         }
         let mut x0 = 0;

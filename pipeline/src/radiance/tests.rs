@@ -641,8 +641,17 @@ fn merge_lmsr_matches_the_scalar_reference_on_every_isa_and_window_length() {
     // scalar build's and its mask the same, also where pixels are saturated in every exposure
     // (the fix-up after the loop) and in the last pixels of a row (270 = 33 blocks of 8 + 6).
     // Every other case (SSE4.1, NEON, LUT windows, 5-6 exposures) runs the channel-by-channel
-    // path: the scalar build's bits.
-    let scene = Scene::spanning_1e5(270, 5, 11);
+    // path: the scalar build's bits. The AVX-512 copy (`merge/all_channels_avx512.rs`) must
+    // give the AVX2 kernel's bits but in a row's last `w % 8` pixels (the AVX2 kernel's scalar
+    // tail), the same operations on 16 lanes, its last block masked (270 = 16 blocks of 16 +
+    // 14; 1540 = two 768-pixel pieces + 4, a row's last piece 4; 12: one masked block).
+    for width in [270, 1540, 12] {
+        lmsr_on_every_isa(width);
+    }
+}
+
+fn lmsr_on_every_isa(width: usize) {
+    let scene = Scene::spanning_1e5(width, 5, 11);
     let t = ColorTransform::new(Mat4::PAPER_A, 0.01).unwrap();
     let lut = Response::from_luts(
         MAX12,
@@ -687,8 +696,24 @@ fn merge_lmsr_matches_the_scalar_reference_on_every_isa_and_window_length() {
             scalar
                 .merge(&win, resp, &mut rgbp, &mut Plane::new(w, h))
                 .unwrap();
+            let avx2 = Isa::Avx2.is_supported().then(|| run(Isa::Avx2));
             for isa in Isa::all_supported() {
                 let got = run(isa);
+                if let (Isa::Avx512, Some(avx2)) = (isa, &avx2) {
+                    // The AVX2 kernel merges a row's last `w % 8` pixels with the scalar
+                    // kernel (no FMA); the AVX-512 one with FMA, as every other pixel: those
+                    // are within FMA's bound (checked below), the rest the AVX2 bits.
+                    let simd = w - w % 8;
+                    for yy in 0..h {
+                        let row = yy * w..yy * w + simd;
+                        for c in 0..4 {
+                            let (a, b) = (&got.0.planes[c].data(), &avx2.0.planes[c].data());
+                            assert_eq!(a[row.clone()], b[row.clone()], "avx512 len {len} w {w}");
+                        }
+                        let (a, b) = (got.1.data(), avx2.1.data());
+                        assert_eq!(a[row.clone()], b[row], "avx512 len {len} w {w}: Y");
+                    }
+                }
                 let fma =
                     isa.without_avx512() == Isa::Avx2 && std::ptr::eq(resp, &linear) && len <= 4;
                 if fma {

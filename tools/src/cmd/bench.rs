@@ -502,7 +502,8 @@ fn run_once(
             allocations,
             both_renderings: both,
             pipeline_rss_mib,
-            isa: [spec.isa, spec.isa, spec.isa],
+            // The demosaic has no AVX-512 copy: it runs its AVX2 one.
+            isa: [spec.isa.without_avx512(), spec.isa, spec.isa],
         })
     })
 }

@@ -211,37 +211,66 @@ fn row<const N: usize, const Y: bool>(
         if !any {
             mask.fill(0);
         } else {
-            // The rare flagged pixels (saturated in every exposure): the bound where a channel
-            // has no usable sample (`Kernel::fix_saturated`), then the matrix again, a pixel at
-            // a time.
-            for (j, (mk, &f)) in mask.iter_mut().zip(flags.iter()).enumerate() {
-                // At most 15 (four bits): the truncating cast is exact.
-                *mk = f as u8;
-                if f == 0 {
-                    continue;
-                }
-                saturated += 1;
-                let i = x0 + j;
-                let (mut m, _) = pixel(&kern, &rows, &te, i);
-                for (c, v) in m.iter_mut().enumerate() {
-                    if f & kern[c].bit != 0 {
-                        *v = (0..N).filter(|&e| rows[c][e][i] >= inp.max_dn).fold(
-                            0.0,
-                            |b: f32, e| {
-                                let s = fr[e].sat[c];
-                                if s > b {
-                                    s
-                                } else {
-                                    b
-                                }
-                            },
-                        );
-                    }
-                }
-                put::<Y>(k, [&mut *o0, &mut *o1, &mut *o2, &mut *o3, &mut *lum], i, m);
-            }
+            saturated += fix_flagged::<N, Y>(
+                inp,
+                k,
+                &kern,
+                &rows,
+                &te,
+                [&mut *o0, &mut *o1, &mut *o2, &mut *o3, &mut *lum],
+                x0,
+                mask,
+                flags,
+            );
         }
         x0 += n;
+    }
+    saturated
+}
+
+/// The rare flagged pixels of the piece at `x0` (saturated in every exposure; `flags` and
+/// `mask` are the piece's): their bits narrowed into `mask`, the bound where a channel has no
+/// usable sample (`Kernel::fix_saturated`), then the matrix again, a pixel at a time. Returns
+/// the flagged pixels. (Shared with the AVX-512 copy.)
+#[allow(clippy::too_many_arguments)]
+pub(super) fn fix_flagged<const N: usize, const Y: bool>(
+    inp: &Inputs<'_>,
+    k: &Coeffs,
+    kern: &[Kernel; 4],
+    rows: &[[&[u16]; N]; 4],
+    te: &[f32; N],
+    outs: [&mut [f32]; 5],
+    x0: usize,
+    mask: &mut [u8],
+    flags: &[u32],
+) -> usize {
+    let fr = &inp.frames[..N];
+    let [o0, o1, o2, o3, lum] = outs;
+    let mut saturated = 0;
+    for (j, (mk, &f)) in mask.iter_mut().zip(flags.iter()).enumerate() {
+        // At most 15 (four bits): the truncating cast is exact.
+        *mk = f as u8;
+        if f == 0 {
+            continue;
+        }
+        saturated += 1;
+        let i = x0 + j;
+        let (mut m, _) = pixel(kern, rows, te, i);
+        for (c, v) in m.iter_mut().enumerate() {
+            if f & kern[c].bit != 0 {
+                *v = (0..N)
+                    .filter(|&e| rows[c][e][i] >= inp.max_dn)
+                    .fold(0.0, |b: f32, e| {
+                        let s = fr[e].sat[c];
+                        if s > b {
+                            s
+                        } else {
+                            b
+                        }
+                    });
+            }
+        }
+        put::<Y>(k, [&mut *o0, &mut *o1, &mut *o2, &mut *o3, &mut *lum], i, m);
     }
     saturated
 }
