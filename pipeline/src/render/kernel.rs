@@ -53,7 +53,11 @@
 //!   thresholds are vectors built once per row (`avx2::Taper`); the rod terms take `r_eff
 //!   p_c` (three products a pixel) and add onto the cone terms by multiply-adds. The same
 //!   bits as `avx2::block` (`render/tests.rs` checks it): 57.5 -> 41 -> 28 -> 25
-//!   instructions per pixel.
+//!   instructions per pixel;
+//! - with [`Isa::Avx512`], pass 2's rows run `avx512::full_row` (`kernel/avx512.rs`): the
+//!   AVX2 row with a block as one 512-bit vector and lane-mask selects, the same bits (it
+//!   keeps the AVX2 reciprocal estimates); the rows it does not take, and `s+` blocks, run
+//!   the AVX2 code. Every other kernel here runs its AVX2 copy ([`Isa::without_avx512`]).
 
 // Lane loops index several fixed-size arrays by the lane (reads clearer than zips of five
 // iterators, and vectorises the same); comparisons are written negated on purpose where NaN
@@ -520,6 +524,11 @@ pub(crate) fn block<O: Ops, const FULL: bool>(f: &Frame, inp: &BlockIn<'_>, o: &
     }
 }
 
+// AVX-512 intrinsics and target features are stable since Rust 1.89: the module needs it.
+#[cfg(target_arch = "x86_64")]
+#[clippy::msrv = "1.89"]
+pub(super) mod avx512;
+
 /// [`block`] written with AVX2 and FMA intrinsics (the `Avx2` copies, default gain exponent):
 /// the skips decided on all [`N`] lanes, then the whole pixel computed 8 lanes (one vector)
 /// at a time, so that every intermediate stays in the 16 vector registers. The same
@@ -538,7 +547,7 @@ mod avx2 {
 
     /// Where a block's lanes lie against a taper `(t0, t1)`.
     #[derive(Clone, Copy, PartialEq, Eq)]
-    enum Side {
+    pub(super) enum Side {
         /// Every lane at or below `t0` (or NaN): `s-` is exactly 0.
         Below,
         /// Every lane at or above `t1`: exactly 1.
@@ -760,7 +769,7 @@ mod avx2 {
     /// (hidden from constant folding, so the bodies read them as memory operands instead
     /// of broadcasting them, and the weight's product, in every block).
     #[derive(Clone, Copy)]
-    struct Taper {
+    pub(super) struct Taper {
         t0: F,
         t1: F,
         /// `w log2(e)`.
@@ -769,7 +778,7 @@ mod avx2 {
 
     impl Taper {
         #[inline(always)]
-        unsafe fn of(s: &ScaleF32) -> Taper {
+        pub(super) unsafe fn of(s: &ScaleF32) -> Taper {
             unsafe {
                 Taper {
                     t0: sp(s.t0),
@@ -1040,13 +1049,13 @@ mod avx2 {
     /// Side codes of the specialised bodies ([`row`]): every lane at or below `t0` (rods
     /// only: the rod term and its gain control skipped), every lane at or above `t1` (the
     /// taper skipped as exactly 1), or the taper computed.
-    const B: u8 = 0;
-    const A: u8 = 1;
-    const T: u8 = 2;
+    pub(super) const B: u8 = 0;
+    pub(super) const A: u8 = 1;
+    pub(super) const T: u8 = 2;
 
     /// The [`Side`] of a const side code.
     #[inline(always)]
-    const fn side_of(code: u8) -> Side {
+    pub(super) const fn side_of(code: u8) -> Side {
         match code {
             B => Side::Below,
             A => Side::Above,
@@ -1100,13 +1109,13 @@ mod avx2 {
     /// [`side_v`] and [`any_plus_v`] (strict `>` as `>=` the next float up; NaN and
     /// negative lanes held at 0 lie below every threshold, which [`Decide::new`] checks are
     /// positive).
-    struct Decide {
+    pub(super) struct Decide {
         /// The lanes of the reduced vector each threshold is compared with.
-        pick: __m256i,
-        thr: F,
+        pub(super) pick: __m256i,
+        pub(super) thr: F,
         sign: F,
         /// Body index per lane mask ([`BODY_NOW`] or [`BODY_ADAPTED`]).
-        table: &'static [u8; 256],
+        pub(super) table: &'static [u8; 256],
     }
 
     /// Mask bits of [`Decide`]: some lane of either rendering at or above its cone `t2`
@@ -1141,7 +1150,7 @@ mod avx2 {
     }
 
     /// The body index of a block whose `s+` fires.
-    const FALLBACK: u8 = 42;
+    pub(super) const FALLBACK: u8 = 42;
 
     /// Body index per lane mask; the eighth bit (NaN threshold) never set, kept so that a
     /// mask indexes the table as it is.
@@ -1184,7 +1193,7 @@ mod avx2 {
         /// [`side_v`] (a threshold not positive and finite, or a cone taper of no width,
         /// whose blocks below `t0` go to [`fallback`]): the row then runs [`block`].
         #[inline(always)]
-        unsafe fn new(f: &Frame) -> Option<Decide> {
+        pub(super) unsafe fn new(f: &Frame) -> Option<Decide> {
             let ok = |s: &ScaleF32| {
                 s.t0 >= 0.0 && s.t0 < s.t1 && s.t1.is_finite() && s.t2 > 0.0 && s.t2.is_finite()
             };
@@ -1263,22 +1272,22 @@ mod avx2 {
     }
 
     /// One row's pointers for [`row`] (all checked at least `w` long).
-    struct RowPtr {
-        l: *const f32,
-        m: *const f32,
-        s: *const f32,
-        r: *const f32,
+    pub(super) struct RowPtr {
+        pub(super) l: *const f32,
+        pub(super) m: *const f32,
+        pub(super) s: *const f32,
+        pub(super) r: *const f32,
         /// The Y row, or null with `yw` (Y from L and M).
-        y: *const f32,
-        yw: [f32; 2],
-        mask: *const u8,
-        rgb: [*mut f32; 3],
-        lum: *mut f32,
-        log: *mut f32,
-        post: *mut f32,
+        pub(super) y: *const f32,
+        pub(super) yw: [f32; 2],
+        pub(super) mask: *const u8,
+        pub(super) rgb: [*mut f32; 3],
+        pub(super) lum: *mut f32,
+        pub(super) log: *mut f32,
+        pub(super) post: *mut f32,
         /// The `s-` tapers of the goal's cones and rods, then the current rendering's (the
         /// goal's again without one).
-        tapers: [Taper; 4],
+        pub(super) tapers: [Taper; 4],
     }
 
     /// What a block adds to the row's per-lane counters: kappa, and -1 per counted lane.
@@ -1482,7 +1491,7 @@ mod avx2 {
     /// take), stored into the row.
     #[inline(never)]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn fallback(f: &Frame, p: &RowPtr, x: usize, ys: [F; 2]) -> Acc {
+    pub(super) unsafe fn fallback(f: &Frame, p: &RowPtr, x: usize, ys: [F; 2]) -> Acc {
         // SAFETY: as in `row`.
         unsafe {
             let [mut l, mut m, mut s, mut r] = [[0.0f32; N]; 4];
@@ -1991,6 +2000,15 @@ pub(crate) fn full_row(
 ) -> RowAcc {
     match isa {
         Isa::Scalar => reference_row(k, inp, out),
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 if isa.is_supported() => {
+            // SAFETY: the CPU has AVX-512 F, BW, DQ and VL, AVX2 and FMA (checked).
+            match unsafe { avx512::full_row(fr, &inp, out) } {
+                Some(acc) => acc,
+                // Rows the 512-bit row does not take: the AVX2 kernel, whole.
+                None => full_row_simd(Isa::Avx2, fr, inp, out),
+            }
+        }
         _ => full_row_simd(isa, fr, inp, out),
     }
 }

@@ -1016,6 +1016,183 @@ fn avx2_row_bodies_give_the_block_kernels_bits() {
 }
 
 #[test]
+// (The 512-bit row is x86_64 only.)
+#[cfg(target_arch = "x86_64")]
+fn avx512_row_gives_the_avx2_kernels_bits() {
+    // The 512-bit row (`kernel/avx512.rs`) against the AVX2 block kernel on every block, on
+    // the blocks of `avx2_row_bodies_give_the_block_kernels_bits`: the same bits and counts
+    // (it takes the AVX2 estimates), so pass 1's samples stay pass 2's numbers; and the
+    // 8-bit frames equal the AVX2 path's. Rows with a moved-back last block, of whole
+    // blocks, of a block and a pixel; every side of every taper and `s+` occur (counted).
+    if !Isa::Avx512.is_supported() {
+        return;
+    }
+    let mut rng = Lcg(31);
+    // Per taper (goal cones, goal rods, current cones, current rods): blocks below, above,
+    // across; and blocks where some `s+` fires.
+    let mut sides = [[0usize; 3]; 4];
+    let mut plus = 0usize;
+    for w in [16 * 40 + 5, 16 * 40, 17] {
+        let mut p: [Vec<f32>; 5] = std::array::from_fn(|_| vec![0.0; w]);
+        let mut mask = vec![0u8; w];
+        let d = DisplayModel::new(DisplayParams::default()).unwrap();
+        for case in 0..60 {
+            let goal = Thresholds {
+                cones: 10f64.powf(-3.0 + 4.0 * f64::from(rng.unit())),
+                rods: 10f64.powf(-4.0 + 3.0 * f64::from(rng.unit())),
+            };
+            let now = match case % 3 {
+                0 => goal,
+                _ if case % 5 == 3 => Thresholds {
+                    cones: goal.cones * 10f64.powf(-0.5 - f64::from(rng.unit())),
+                    rods: goal.rods * 10f64.powf(-1.0 - f64::from(rng.unit())),
+                },
+                _ => Thresholds {
+                    cones: goal.cones * 10f64.powf(f64::from(rng.unit()) * 2.0 - 0.5),
+                    rods: goal.rods * 10f64.powf(f64::from(rng.unit()) * 2.0 - 0.5),
+                },
+            };
+            for b in 0..w.div_ceil(16) {
+                let lum = (goal.cones * 10f64.powf(f64::from(rng.unit()) * 6.0 - 3.0)) as f32;
+                let rod = (goal.rods * 10f64.powf(f64::from(rng.unit()) * 6.0 - 3.0)) as f32;
+                let spread = [0.0, 0.01, 2.0][(rng.unit() * 3.0) as usize % 3];
+                let masked = rng.unit() < 0.2;
+                for i in b * 16..((b + 1) * 16).min(w) {
+                    let v = 1.0 + spread * rng.unit();
+                    let tint: [f32; 3] = std::array::from_fn(|_| 0.8 + 0.4 * rng.unit());
+                    for c in 0..3 {
+                        p[c][i] = D65[c] * tint[c] * lum * v;
+                    }
+                    p[3][i] = rod * (1.0 + spread * rng.unit());
+                    p[4][i] = 0.689903 * p[0][i] + 0.348322 * p[1][i];
+                    mask[i] = u8::from(masked && rng.unit() < 0.1);
+                }
+            }
+            let settings = RenderSettings {
+                pupil: if case % 5 == 1 {
+                    Pupil::FixedDiameterMm(5.0)
+                } else {
+                    Pupil::default()
+                },
+                ..RenderSettings::default()
+            };
+            let r = Renderer::new(w, 1, DisplayParams::default(), settings).unwrap();
+            let k = r.kernel(&View { now, goal }, d.reference_gains()).unwrap();
+            let fr = kernel::Frame::new(&k);
+            let inp = kernel::RowIn {
+                lmsry: [&p[0], &p[1], &p[2], &p[3], &p[4]],
+                mask: &mask,
+                yw: (case % 2 == 1).then_some([0.689903, 0.348322]),
+            };
+            // The blocks' sides as the row decides them (whole blocks, then the last moved
+            // back).
+            let n = k.now.unwrap_or(k.goal);
+            let tapers = [
+                (k.goal.cones, 4),
+                (k.goal.rods, 3),
+                (n.cones, 4),
+                (n.rods, 3),
+            ];
+            for b in 0..w.div_ceil(16) {
+                let x = (16 * b).min(w - 16);
+                for (j, (s, q)) in tapers.iter().enumerate() {
+                    let v = &p[*q][x..x + 16];
+                    let side = if v.iter().all(|&v| v >= s.t1) {
+                        1
+                    } else if v.iter().all(|&v| v <= s.t0 || v.is_nan()) {
+                        0
+                    } else {
+                        2
+                    };
+                    sides[j][side] += 1;
+                }
+                plus += usize::from(
+                    p[4][x..x + 16]
+                        .iter()
+                        .any(|&v| v >= k.goal.cones.t2 || v >= n.cones.t2),
+                );
+            }
+            let run = |isa: Isa, blocks: bool| {
+                let mut b: [Vec<f32>; 6] = std::array::from_fn(|_| vec![0.0; w]);
+                let [r0, r1, r2, lum, log, post] = &mut b;
+                let mut out = kernel::RowOut {
+                    rgb: [r0, r1, r2],
+                    lum,
+                    log,
+                    post,
+                };
+                let acc = if blocks {
+                    kernel::full_row_blocks(isa, &fr, inp, &mut out)
+                } else {
+                    kernel::full_row(isa, &k, &fr, inp, &mut out)
+                };
+                (b, acc)
+            };
+            let (want, want_acc) = run(Isa::Avx2, true);
+            let (got, acc) = run(Isa::Avx512, false);
+            for (q, (g, e)) in got.iter().zip(&want).enumerate() {
+                for i in 0..w {
+                    assert_eq!(
+                        g[i].to_bits(),
+                        e[i].to_bits(),
+                        "case {case} w {w} output {q} px {i}: {} vs {}",
+                        g[i],
+                        e[i]
+                    );
+                }
+            }
+            assert_eq!(acc.visible, want_acc.visible, "case {case}");
+            // The same per-lane sums as the AVX2 row's.
+            let (_, row_acc) = run(Isa::Avx2, false);
+            assert_eq!(acc, row_acc, "case {case} w {w}");
+            // And the 512-bit row took the row.
+            let mut b: [Vec<f32>; 6] = std::array::from_fn(|_| vec![0.0; w]);
+            let [r0, r1, r2, lum, log, post] = &mut b;
+            let mut out = kernel::RowOut {
+                rgb: [r0, r1, r2],
+                lum,
+                log,
+                post,
+            };
+            // SAFETY: the CPU has AVX-512 (checked above).
+            assert!(unsafe { kernel::avx512::takes(&fr, &inp, &mut out) });
+        }
+    }
+    println!("avx512 row: block sides (below, above, across) {sides:?}, s+ blocks {plus}");
+    for (j, s) in sides.iter().enumerate() {
+        // The goal's cones have no separate "below" body (their taper is computed).
+        let need = if j % 2 == 0 { &s[1..] } else { &s[..] };
+        assert!(need.iter().all(|&c| c > 0), "taper {j}: {s:?}");
+    }
+    assert!(plus > 0);
+    // The 8-bit frames of the AVX2 path and the 512-bit one, adapting and adapted.
+    let (w, h) = (645, 23);
+    let (lmsr, y, mask) = evening(w, h);
+    let mut worst = 0u8;
+    for view in [adapting_view(), View::adapted(adapting_view().goal)] {
+        let frames: Vec<Vec<u8>> = [Isa::Avx2, Isa::Avx512]
+            .iter()
+            .map(|&isa| {
+                let mut r =
+                    Renderer::new(w, h, DisplayParams::default(), RenderSettings::default())
+                        .unwrap();
+                r.set_isa(isa).unwrap();
+                let mut o = vec![0u8; 3 * w * h];
+                r.render(&lmsr, &y, &mask, &view, None, Output::Rgb8(&mut o))
+                    .unwrap();
+                o
+            })
+            .collect();
+        for (a, b) in frames[0].iter().zip(&frames[1]) {
+            worst = worst.max(a.abs_diff(*b));
+        }
+    }
+    println!("avx512 vs avx2 8-bit codes: worst difference {worst}");
+    // The same numbers, so the same codes (not only within one code).
+    assert_eq!(worst, 0);
+}
+
+#[test]
 fn vector_kernels_match_the_reference_at_the_ends_of_the_tapers() {
     // Whole blocks (16 lanes) at the ends of the `s-` tapers, where the vector kernels' block
     // skips decide: rods all just above t0 of both renderings (every lane's taper underflows
