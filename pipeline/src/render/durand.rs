@@ -31,8 +31,9 @@
 //! x-z slice, linear in y), then each pixel interpolates the four (sum, count) pairs around
 //! it in x and z (with AVX2: 16-byte loads of each pixel's two (sum, count) pairs, the lerps
 //! on the loaded quads and a partial transpose, `slice_lerp8`; the gain's exp2 in the same
-//! loop). [`Durand::base_row`] (trilinear in the grid itself) is the per-pixel reference, and
-//! what `Isa::Scalar` runs. The grid's blur and the splat's cell indices run the best ISA of
+//! loop; with AVX-512 the same operations 16 pixels at a time on pairs fetched by gathers,
+//! `render/durand_avx512.rs`, the same bits). [`Durand::base_row`] (trilinear in the grid
+//! itself) is the per-pixel reference, and what `Isa::Scalar` runs. The grid's blur and the splat's cell indices run the best ISA of
 //! the CPU whatever the renderer's `Isa` (they give the same bits on every ISA, and
 //! [`ToneInput`] carries none).
 //!
@@ -53,7 +54,7 @@ use super::tonemap::{check_tau, Anchor, ToneInput, ToneMap, DEFAULT_TAU_S};
 use crate::isa::Isa;
 
 /// Cells of padding around the grid on every axis: the 5-tap blur reaches two cells.
-const PAD: usize = 2;
+pub(super) const PAD: usize = 2;
 /// Most range cells (before padding). Why 64: 64 x 0.4 = 25.6 decades, more than any scene
 /// and sensor hold (values beyond fall into the end cells); it bounds the grid made in `new`.
 const MAX_RANGE_CELLS: usize = 64;
@@ -69,7 +70,7 @@ const BASE_BIN_LOG10: f32 = 0.01;
 /// range a robust, count-weighted statistic.
 const BASE_TAIL: f32 = 0.005;
 /// Below this interpolated count the base is the pixel's own value (no neighbours in range).
-const MIN_WEIGHT: f32 = 1e-6;
+pub(super) const MIN_WEIGHT: f32 = 1e-6;
 /// Samples per spatial sigma (per axis) that the automatic splat step keeps. Why 6.4: at
 /// 1320x736 (sigma 26.4 px, step 4) the grid's error against the brute force grows from mean
 /// 0.0050 / p99 0.0188 log10 at step 2 to 0.0053 / 0.0211, and the change of the base between
@@ -438,12 +439,12 @@ multiversion_ops! {
 }
 
 /// Per-frame constants of [`slice_gains`].
-struct SliceK {
+pub(super) struct SliceK {
     /// Floats per x column of the slice (`2 gz`).
-    gz2: usize,
-    lo: f32,
-    inv_r: f32,
-    zmax: f32,
+    pub(super) gz2: usize,
+    pub(super) lo: f32,
+    pub(super) inv_r: f32,
+    pub(super) zmax: f32,
 }
 
 /// Checks the one bound every index of [`slice_gains`] relies on: `(x0 + 2) * 2 gz <=
@@ -557,7 +558,7 @@ unsafe fn slice_lerp8(
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[allow(clippy::too_many_arguments)]
-unsafe fn slice_gains_avx2(
+pub(super) unsafe fn slice_gains_avx2(
     k: &SliceK,
     slice: &[f32],
     col_lo: &[u32],
@@ -682,6 +683,17 @@ fn slice_gains(
     log: &[f32],
     out: &mut [f32],
 ) {
+    #[cfg(target_arch = "x86_64")]
+    if isa == Isa::Avx512 && isa.is_supported() {
+        // SAFETY: the CPU has AVX-512 F/BW/DQ/VL, AVX2 and FMA (checked); the bounds are the
+        // caller's `slice_fits`.
+        unsafe {
+            super::durand_avx512::slice_gains_avx512(
+                k, slice, col_lo, col_off, col_w, exp2, log, out,
+            )
+        };
+        return;
+    }
     #[cfg(target_arch = "x86_64")]
     if isa.without_avx512() == Isa::Avx2
         && isa.is_supported()

@@ -2404,7 +2404,7 @@ unsafe fn finish_runs<const WIDE: bool>(
 /// The CPU must have AVX2.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-unsafe fn finish_rgb8_avx2(
+pub(super) unsafe fn finish_rgb8_avx2(
     k: &FinishK,
     inp: FinishIn<'_>,
     enc: &super::encode::Encoder,
@@ -2497,6 +2497,14 @@ pub(crate) fn finish_rgb8(
     out: &mut [u8],
 ) -> u64 {
     let w = inp.mask.len();
+    #[cfg(target_arch = "x86_64")]
+    if isa == Isa::Avx512 && isa.is_supported() && std::arch::is_x86_feature_detected!("avx512vbmi")
+    {
+        let _ = lin;
+        let out = &mut out[..3 * w];
+        // SAFETY: the CPU has AVX-512 F/BW/DQ/VL/VBMI and AVX2 (checked).
+        return unsafe { super::finish_avx512::finish_rgb8_avx512(k, inp, enc, out) };
+    }
     let isa = isa.without_avx512();
     match isa {
         Isa::Scalar => {

@@ -11,6 +11,8 @@
 //!   value (exact rounding, no square root or search);
 //! - [`kernel`]: the vector block kernels of the two passes (AVX2 / SSE4.1 / NEON, chosen by
 //!   [`Isa`] at run time; `Isa::Scalar` runs the per-pixel references) and the gamut mapping;
+//!   `finish_avx512` and `durand_avx512`: the 16-lane copies of the final step and of Durand's
+//!   slice that `Isa::Avx512` runs (the same codes and bits as their AVX2 copies);
 //! - [`fastmath`]: the f32 log/exp/rsqrt approximations the passes use.
 //!
 //! [`Renderer`] owns every buffer (made in [`Renderer::new`]) and renders a frame in two
@@ -50,8 +52,12 @@
 pub mod brightness;
 pub mod display;
 pub mod durand;
+#[cfg(target_arch = "x86_64")]
+mod durand_avx512;
 pub mod encode;
 pub mod fastmath;
+#[cfg(target_arch = "x86_64")]
+mod finish_avx512;
 pub mod kernel;
 mod simd;
 pub mod tonemap;
