@@ -49,7 +49,7 @@ fn push_merge_and_lmsr_allocate_nothing_after_warm_up() {
             exposure_s: exposures[k],
             analogue_gain: 1.0,
         };
-        if n % 2 == 0 {
+        if n.is_multiple_of(2) {
             window.push(&frames[k], meta).unwrap();
         } else {
             for (d, s) in spare.planes.iter_mut().zip(&frames[k].planes) {

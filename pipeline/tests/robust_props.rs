@@ -59,7 +59,13 @@ impl Mosaic {
                 v
             }
             Mosaic::Stripes { period } => (0..n)
-                .map(|i| if (i % W) / period % 2 == 0 { WHITE } else { 0 })
+                .map(|i| {
+                    if ((i % W) / period).is_multiple_of(2) {
+                        WHITE
+                    } else {
+                        0
+                    }
+                })
                 .collect(),
         }
     }

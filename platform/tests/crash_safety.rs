@@ -154,7 +154,7 @@ fn read_back(path: &Path, pixel_every: u64) -> Result<(u64, u64, bool), ClipErro
     while let Some(info) = r.next_raw(&mut buf)? {
         let (want, want_info) = frame(f, k);
         assert_eq!(info, want_info, "{}: frame {k}", path.display());
-        if k % pixel_every == 0 {
+        if k.is_multiple_of(pixel_every) {
             assert!(
                 buf.data() == want.data(),
                 "{}: pixels of {k}",
@@ -424,7 +424,7 @@ fn a_file_size_limit_is_a_clear_error_and_leaves_a_valid_file() {
         "a full disk is a runtime failure (exit 1)"
     );
     let durable = v["durable"].as_u64().unwrap();
-    assert!(durable >= 7 && durable % 7 == 0, "{durable}");
+    assert!(durable >= 7 && durable.is_multiple_of(7), "{durable}");
     assert!(std::fs::metadata(&clip).unwrap().len() <= 2 << 20);
 
     // The file is a complete MCAP: every durable frame, identical, and no truncation.

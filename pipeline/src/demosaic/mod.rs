@@ -328,7 +328,7 @@ impl Demosaicer {
                 format!("{width}x{height} is empty"),
             ));
         }
-        if width % n != 0 || height % n != 0 {
+        if !width.is_multiple_of(n) || !height.is_multiple_of(n) {
             return Err(PipelineError::geometry(
                 "size",
                 format!(

@@ -265,7 +265,7 @@ impl CountBand<'_> {
         r: &[f32],
         mask: &[u8],
     ) {
-        if y % SAMPLE_STEP != 0 {
+        if !y.is_multiple_of(SAMPLE_STEP) {
             return;
         }
         count_row(
@@ -606,7 +606,7 @@ mod tests {
             f32::MIN_POSITIVE,
         ];
         let value = |rng: &mut Rng| -> f32 {
-            if rng.next() % 16 == 0 {
+            if rng.next().is_multiple_of(16) {
                 special[(rng.next() % special.len() as u64) as usize]
             } else {
                 10f64.powf(rng.unit() * 18.0 - 9.0) as f32
@@ -618,7 +618,7 @@ mod tests {
         for i in 0..w * h {
             y.data_mut()[i] = value(&mut rng);
             r.data_mut()[i] = value(&mut rng);
-            m.data_mut()[i] = u8::from(rng.next() % 20 == 0);
+            m.data_mut()[i] = u8::from(rng.next().is_multiple_of(20));
         }
         (y, r, m)
     }

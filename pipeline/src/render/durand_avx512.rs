@@ -35,11 +35,6 @@
 //! with `--isa avx2` and the merge rows (AVX2 code under both) 2-9% slower: the 512-bit
 //! instructions seem to lower the clock for the whole pass (docs/perf.md).
 
-// The AVX-512 intrinsics are stable from Rust 1.89; the workspace's `rust-version` (1.85)
-// predates them (raising it turns on newer lints across the workspace: left to a change of
-// its own).
-#![allow(clippy::incompatible_msrv)]
-
 use std::arch::x86_64::*;
 
 use super::durand::{slice_gains_avx2, SliceK, MIN_WEIGHT, PAD};

@@ -524,9 +524,9 @@ pub(crate) fn block<O: Ops, const FULL: bool>(f: &Frame, inp: &BlockIn<'_>, o: &
     }
 }
 
-// AVX-512 intrinsics and target features are stable since Rust 1.89: the module needs it.
+// AVX-512 intrinsics and target features are stable since Rust 1.89 (the workspace's
+// `rust-version`).
 #[cfg(target_arch = "x86_64")]
-#[clippy::msrv = "1.89"]
 pub(super) mod avx512;
 
 /// [`block`] written with AVX2 and FMA intrinsics (the `Avx2` copies, default gain exponent):

@@ -1028,7 +1028,7 @@ impl RenderRows<'_> {
         let acc = buf.kernel_row(isa, &self.kernel, &self.frame, self.tone, yy, inp);
         band.acc.visible += acc.visible;
         band.acc.kappa_sum += acc.kappa_sum;
-        if yy % self.step == 0 {
+        if yy.is_multiple_of(self.step) {
             let k = yy / self.step - band.first_sample_row;
             let dst = &mut band.samples[k * self.sw..(k + 1) * self.sw];
             kernel::gather_every(isa, &buf.log, self.step, dst);

@@ -590,7 +590,7 @@ impl FrameGeometry {
             return Err(bad(format!("frame size {width}x{height}: no photosites")));
         }
         let (group, _) = layout.packing.group();
-        if width % group != 0 {
+        if !width.is_multiple_of(group) {
             return Err(bad(format!(
                 "width {width} is not a multiple of {group}, which {} packing needs",
                 layout.fourcc

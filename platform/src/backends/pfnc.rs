@@ -207,7 +207,7 @@ pub fn unpack(
             src.len()
         ));
     }
-    if layout.packing == Packing::Gev12Packed && width % 2 != 0 {
+    if layout.packing == Packing::Gev12Packed && !width.is_multiple_of(2) {
         return Err(format!(
             "Mono12Packed rows pack samples in pairs; width {width} is odd"
         ));

@@ -119,7 +119,7 @@ pub fn append_raw(format: &FrameFormat, data: &[u16], info: &FrameInfo, out: &mu
     for (dst, v) in out[start..].chunks_exact_mut(2).zip(data) {
         dst.copy_from_slice(&v.to_le_bytes());
     }
-    while (out.len() - base - 4) % 4 != 0 {
+    while !(out.len() - base - 4).is_multiple_of(4) {
         out.push(0);
     }
     out.extend_from_slice(&((cfa_len + 1) as u32).to_le_bytes());

@@ -182,8 +182,8 @@ unsafe fn block<const N: usize, const Y: bool>(
         for ch in 0..4 {
             let mut num = zero;
             let mut den = zero;
-            for e in 0..N {
-                let raw = load(rows[ch][e]);
+            for (e, row) in rows[ch].iter().enumerate() {
+                let raw = load(row);
                 // `Kernel::sample`: the DN clamped to `max_dn`, its hat weight, the terms; the
                 // first sample starts the sums, the others add with one rounding (FMA), as the
                 // AVX2 kernel does.
