@@ -231,7 +231,11 @@ fn row<const N: usize, const Y: bool>(
 /// The rare flagged pixels of the piece at `x0` (saturated in every exposure; `flags` and
 /// `mask` are the piece's): their bits narrowed into `mask`, the bound where a channel has no
 /// usable sample (`Kernel::fix_saturated`), then the matrix again, a pixel at a time. Returns
-/// the flagged pixels. (Shared with the AVX-512 copy.)
+/// the flagged pixels. (Shared with the AVX-512 copy.) Inlined into each kernel's row, so
+/// that it is compiled with the row's target features: as a function of its own it was built
+/// for the baseline x86_64 (`f32::min` / `max` as calls), and the merge rows cost 1.4
+/// instructions per pixel more on the bench's 5% saturated pixels.
+#[inline(always)]
 #[allow(clippy::too_many_arguments)]
 pub(super) fn fix_flagged<const N: usize, const Y: bool>(
     inp: &Inputs<'_>,
