@@ -108,8 +108,9 @@ else
         "- goal count rows:$count" "- render rows:$render"
         "adaptation + analysis:$rest" "total:$total")
 fi
-isa_used=$("$MESOPIC" bench --size 16x16 --frames 1 --warm-up 0 --threads 1 --isa "$ISA" --json \
-    | sed -n 's/.*"isa":"\([^"]*\)".*/\1/p')
+# The set the kernels ran under valgrind (whose CPUID hides AVX-512: `auto` is AVX2 there).
+isa_used=$(valgrind --tool=none -q "$MESOPIC" bench --size 16x16 --frames 1 --warm-up 0 \
+    --threads 1 --isa "$ISA" --json | sed -n 's/.*"isa":"\([^"]*\)".*/\1/p')
 
 echo "Instructions per pixel per frame (callgrind, \`tools/bench/callgrind.sh $SIZE $ISA $EXPOSURES\`:"
 echo "${SIZE}, ${EXPOSURES} exposures, 1 thread, isa ${isa_used}, $frames steady-state frames)"
