@@ -361,7 +361,10 @@ impl Pipeline {
             Some(pool) => pool.install(|| self.demosaicer.0.process(raw, &mut self.spare))?,
             None => self.demosaicer.0.process(raw, &mut self.spare)?,
         }
-        self.window.push_swap(&mut self.spare, *meta)?;
+        // The demosaic caps every output sample at white - black (`demosaic/tests.rs` checks
+        // it on every ISA and denoiser), which is the response's `max_dn` (checked above).
+        self.window
+            .push_swap_bounded(&mut self.spare, *meta, max_dn)?;
         self.last_demosaic_us = us(t);
         Ok(())
     }

@@ -555,3 +555,51 @@ fn traffic_probe_1920x1080() {
         d.process(&m, &mut out).unwrap();
     }
 }
+
+/// The pipeline pushes the demosaic's planes into the exposure window with the bound `white -
+/// black` (`ExposureWindow::push_swap_bounded`), and the merge then skips its per-sample clamp
+/// to `max_dn`: every output sample must be at most that, on every ISA, method and denoiser.
+#[test]
+fn every_output_sample_is_at_most_white_minus_black() {
+    let (w, h) = (68, 20);
+    for (bits, black, white) in [(12u8, 64u16, 4095u16), (16, 1000, 65535)] {
+        let mut rng = Rng::new(u64::from(bits) + 7);
+        let top = 1u32 << bits;
+        // Uniform noise, and a quarter of the samples at the white level (bright edges are
+        // where the ratio restore overshoots most).
+        let data: Vec<u16> = (0..w * h)
+            .map(|_| {
+                if rng.below(4) == 0 {
+                    white
+                } else {
+                    rng.below(top)
+                }
+            })
+            .collect();
+        let m = MosaicView::new(&data, w, h, w, bits, black, white).unwrap();
+        let max = white - black;
+        for method in [Method::Paper, Method::Bilinear] {
+            for denoise in DENOISERS {
+                for isa in Isa::all_supported() {
+                    let cfg = DemosaicConfig {
+                        method,
+                        denoise,
+                        isa,
+                        ..Default::default()
+                    };
+                    let tile = CfaTile::parse("SCF1WGWR").unwrap();
+                    let mut d = Demosaicer::new(w, h, tile, cfg).unwrap();
+                    let mut got = Rgbp::new(w, h);
+                    d.process(&m, &mut got).unwrap();
+                    for c in Channel::ALL {
+                        let most = got.plane(c).data().iter().copied().max().unwrap();
+                        assert!(
+                            most <= max,
+                            "{bits}-bit {method:?} {denoise:?} {isa} {c:?}: {most} > {max}"
+                        );
+                    }
+                }
+            }
+        }
+    }
+}

@@ -118,6 +118,9 @@ struct Inputs<'a> {
     te_min: f32,
     width: usize,
     coeffs: Option<Coeffs>,
+    /// Every exposure's samples are at most `max_dn` (the window's bounds): the all-channel
+    /// kernels skip their per-sample clamp.
+    capped: bool,
 }
 
 /// The merge's chunk buffers: the merged channels, the saturation bits of each channel (in
@@ -427,6 +430,7 @@ fn prepare<'a>(
         te_min,
         width: window.width(),
         coeffs,
+        capped: window.samples_at_most(response.max_dn),
     })
 }
 

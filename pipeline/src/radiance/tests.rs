@@ -650,6 +650,43 @@ fn merge_lmsr_matches_the_scalar_reference_on_every_isa_and_window_length() {
     }
 }
 
+/// The pipeline pushes its demosaic's planes with a bound (`push_swap_bounded`: at most
+/// `white - black`, the response's `max_dn`), and the all-channel kernels then skip their
+/// per-sample clamp: the same bits as a window pushed without one, on every ISA.
+#[test]
+fn a_window_bounded_by_max_dn_merges_to_the_same_bits_without_the_clamp() {
+    let scene = Scene::spanning_1e5(270, 5, 11);
+    let t = ColorTransform::new(Mat4::PAPER_A, 0.01).unwrap();
+    let linear = Response::linear(MAX12).unwrap();
+    let (w, h) = (scene.w, scene.h);
+    for len in 1..=4 {
+        let mut plain = ExposureWindow::new(w, h, len).unwrap();
+        let mut bounded = ExposureWindow::new(w, h, len).unwrap();
+        for n in 0..len {
+            let te = 0.039 * 6f64.powi(n as i32);
+            let mut f = scene.expose(te, 1.0, &|x| x);
+            plain.push(&f, meta(n as u64, te, 1.0)).unwrap();
+            bounded
+                .push_swap_bounded(&mut f, meta(n as u64, te, 1.0), MAX12)
+                .unwrap();
+        }
+        assert!(bounded.samples_at_most(MAX12) && !bounded.samples_at_most(MAX12 - 1));
+        assert!(!plain.samples_at_most(MAX12));
+        for isa in Isa::all_supported() {
+            let merger = HdrMerger::new(1).unwrap().with_isa(isa).unwrap();
+            let run = |win: &ExposureWindow| {
+                let (mut lmsr, mut y, mut mask) =
+                    (Rgbp::new(w, h), Plane::new(w, h), Plane::new(w, h));
+                merger
+                    .merge_lmsr(win, &linear, &t, &mut lmsr, &mut y, &mut mask)
+                    .unwrap();
+                (lmsr, y, mask)
+            };
+            assert!(run(&bounded) == run(&plain), "{isa} len {len}");
+        }
+    }
+}
+
 fn lmsr_on_every_isa(width: usize) {
     let scene = Scene::spanning_1e5(width, 5, 11);
     let t = ColorTransform::new(Mat4::PAPER_A, 0.01).unwrap();

@@ -27,6 +27,10 @@ pub struct ExposureWindow {
     height: usize,
     slots: Vec<Rgbp<u16>>,
     metas: Vec<FrameMeta>,
+    /// Per slot, a bound on every sample of its planes when the pusher knows one
+    /// ([`ExposureWindow::push_swap_bounded`]: the pipeline's demosaic caps its output at
+    /// `white - black`); the merge then skips its per-sample clamp to the response's `max_dn`.
+    bounds: Vec<Option<u16>>,
     /// Slot indices, oldest first.
     order: heapless::Deque<u8, MAX_EXPOSURES>,
 }
@@ -57,6 +61,7 @@ impl ExposureWindow {
             height,
             slots: (0..capacity).map(|_| Rgbp::new(width, height)).collect(),
             metas: vec![blank; capacity],
+            bounds: vec![None; capacity],
             order: heapless::Deque::new(),
         })
     }
@@ -119,7 +124,7 @@ impl ExposureWindow {
         for (dst, src) in self.slots[slot].planes.iter_mut().zip(&frame.planes) {
             dst.data_mut().copy_from_slice(src.data());
         }
-        self.commit(slot, meta);
+        self.commit(slot, meta, None);
         Ok(())
     }
 
@@ -131,10 +136,44 @@ impl ExposureWindow {
         frame: &mut Rgbp<u16>,
         meta: FrameMeta,
     ) -> Result<(), PipelineError> {
+        self.push_swap_with(frame, meta, None)
+    }
+
+    /// [`ExposureWindow::push_swap`] of a frame whose every sample is at most `bound` (the
+    /// caller's promise: the pipeline's demosaic caps its output at `white - black`). A merge
+    /// whose every exposure is bounded by the response's `max_dn` skips its per-sample clamp
+    /// ([`ExposureWindow::samples_at_most`]).
+    pub(crate) fn push_swap_bounded(
+        &mut self,
+        frame: &mut Rgbp<u16>,
+        meta: FrameMeta,
+        bound: u16,
+    ) -> Result<(), PipelineError> {
+        debug_assert!(frame
+            .planes
+            .iter()
+            .all(|p| p.data().iter().all(|&v| v <= bound)));
+        self.push_swap_with(frame, meta, Some(bound))
+    }
+
+    fn push_swap_with(
+        &mut self,
+        frame: &mut Rgbp<u16>,
+        meta: FrameMeta,
+        bound: Option<u16>,
+    ) -> Result<(), PipelineError> {
         let slot = self.admit(frame, &meta)?;
         std::mem::swap(&mut self.slots[slot], frame);
-        self.commit(slot, meta);
+        self.commit(slot, meta, bound);
         Ok(())
+    }
+
+    /// Whether every exposure held was pushed with a bound of at most `max`
+    /// ([`ExposureWindow::push_swap_bounded`]).
+    pub(crate) fn samples_at_most(&self, max: u16) -> bool {
+        self.order
+            .iter()
+            .all(|&s| matches!(self.bounds[s as usize], Some(b) if b <= max))
     }
 
     /// Validates a frame and returns the slot it will go to, changing nothing.
@@ -187,11 +226,12 @@ impl ExposureWindow {
         })
     }
 
-    fn commit(&mut self, slot: usize, meta: FrameMeta) {
+    fn commit(&mut self, slot: usize, meta: FrameMeta, bound: Option<u16>) {
         if self.is_full() {
             self.order.pop_front();
         }
         self.metas[slot] = meta;
+        self.bounds[slot] = bound;
         // Cannot fail: `order` holds at most `capacity <= MAX_EXPOSURES` indices, and one was
         // just popped if it was full. `slot < MAX_EXPOSURES <= u8::MAX`.
         let _ = self.order.push_back(slot as u8);

@@ -54,23 +54,44 @@ pub(super) unsafe fn merge_row(
     flags: &mut [u32],
 ) -> usize {
     match (inp.frames.len(), lum) {
-        (1, None) => row::<1, false>(inp, k, y, out, &mut [], mask, flags),
-        (2, None) => row::<2, false>(inp, k, y, out, &mut [], mask, flags),
-        (3, None) => row::<3, false>(inp, k, y, out, &mut [], mask, flags),
-        (4, None) => row::<4, false>(inp, k, y, out, &mut [], mask, flags),
-        (1, Some(l)) => row::<1, true>(inp, k, y, out, l, mask, flags),
-        (2, Some(l)) => row::<2, true>(inp, k, y, out, l, mask, flags),
-        (3, Some(l)) => row::<3, true>(inp, k, y, out, l, mask, flags),
-        (4, Some(l)) => row::<4, true>(inp, k, y, out, l, mask, flags),
+        (1, None) => clamped::<1, false>(inp, k, y, out, &mut [], mask, flags),
+        (2, None) => clamped::<2, false>(inp, k, y, out, &mut [], mask, flags),
+        (3, None) => clamped::<3, false>(inp, k, y, out, &mut [], mask, flags),
+        (4, None) => clamped::<4, false>(inp, k, y, out, &mut [], mask, flags),
+        (1, Some(l)) => clamped::<1, true>(inp, k, y, out, l, mask, flags),
+        (2, Some(l)) => clamped::<2, true>(inp, k, y, out, l, mask, flags),
+        (3, Some(l)) => clamped::<3, true>(inp, k, y, out, l, mask, flags),
+        (4, Some(l)) => clamped::<4, true>(inp, k, y, out, l, mask, flags),
         // `applies` admits 1 to 4 exposures only.
         _ => unreachable!("the all-channel merge takes windows of 1 to 4 exposures"),
     }
 }
 
-/// The row with `N` exposures; `Y`: write the Y row too.
+/// [`row`] with the per-sample clamp to `max_dn` unless every exposure's samples are known to
+/// be at most `max_dn` (`Inputs::capped`: the pipeline's demosaic caps its output; 3-9% of
+/// the merge rows, docs/perf.md).
 #[inline]
 #[target_feature(enable = "avx2,fma")]
-fn row<const N: usize, const Y: bool>(
+fn clamped<const N: usize, const Y: bool>(
+    inp: &Inputs<'_>,
+    k: &Coeffs,
+    y: usize,
+    out: [&mut [f32]; 4],
+    lum: &mut [f32],
+    mask: &mut [u8],
+    flags: &mut [u32],
+) -> usize {
+    if inp.capped {
+        row::<N, Y, false>(inp, k, y, out, lum, mask, flags)
+    } else {
+        row::<N, Y, true>(inp, k, y, out, lum, mask, flags)
+    }
+}
+
+/// The row with `N` exposures; `Y`: write the Y row too; `C`: clamp each DN to `max_dn`.
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+fn row<const N: usize, const Y: bool, const C: bool>(
     inp: &Inputs<'_>,
     k: &Coeffs,
     y: usize,
@@ -130,7 +151,8 @@ fn row<const N: usize, const Y: bool>(
                     // SAFETY: `row` has `w` samples and `i0 + LANES <= x0 + n <= w`.
                     let raw = unsafe { _mm_loadu_si128(row.as_ptr().add(i0).cast()) };
                     // `Kernel::sample`: the DN clamped to `max_dn`, its hat weight, the terms.
-                    let z = _mm256_cvtepi32_ps(_mm256_cvtepu16_epi32(_mm_min_epu16(raw, max_u16)));
+                    let raw = if C { _mm_min_epu16(raw, max_u16) } else { raw };
+                    let z = _mm256_cvtepi32_ps(_mm256_cvtepu16_epi32(raw));
                     let w = _mm256_min_ps(z, _mm256_sub_ps(max_f, z));
                     // The first sample starts the sums, as in `Kernel::fused` (no `0 + x`); the
                     // others add theirs with one rounding (FMA).

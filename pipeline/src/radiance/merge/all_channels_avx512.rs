@@ -35,23 +35,44 @@ pub(in crate::radiance) unsafe fn merge_row(
     flags: &mut [u32],
 ) -> usize {
     match (inp.frames.len(), lum) {
-        (1, None) => row::<1, false>(inp, k, y, out, &mut [], mask, flags),
-        (2, None) => row::<2, false>(inp, k, y, out, &mut [], mask, flags),
-        (3, None) => row::<3, false>(inp, k, y, out, &mut [], mask, flags),
-        (4, None) => row::<4, false>(inp, k, y, out, &mut [], mask, flags),
-        (1, Some(l)) => row::<1, true>(inp, k, y, out, l, mask, flags),
-        (2, Some(l)) => row::<2, true>(inp, k, y, out, l, mask, flags),
-        (3, Some(l)) => row::<3, true>(inp, k, y, out, l, mask, flags),
-        (4, Some(l)) => row::<4, true>(inp, k, y, out, l, mask, flags),
+        (1, None) => clamped::<1, false>(inp, k, y, out, &mut [], mask, flags),
+        (2, None) => clamped::<2, false>(inp, k, y, out, &mut [], mask, flags),
+        (3, None) => clamped::<3, false>(inp, k, y, out, &mut [], mask, flags),
+        (4, None) => clamped::<4, false>(inp, k, y, out, &mut [], mask, flags),
+        (1, Some(l)) => clamped::<1, true>(inp, k, y, out, l, mask, flags),
+        (2, Some(l)) => clamped::<2, true>(inp, k, y, out, l, mask, flags),
+        (3, Some(l)) => clamped::<3, true>(inp, k, y, out, l, mask, flags),
+        (4, Some(l)) => clamped::<4, true>(inp, k, y, out, l, mask, flags),
         // `applies` admits 1 to 4 exposures only.
         _ => unreachable!("the all-channel merge takes windows of 1 to 4 exposures"),
     }
 }
 
-/// The row with `N` exposures; `Y`: write the Y row too.
+/// [`row`] with the per-sample clamp to `max_dn` unless every exposure's samples are known to
+/// be at most `max_dn` (`Inputs::capped`: the pipeline's demosaic caps its output; 3-9% of
+/// the merge rows, docs/perf.md).
 #[inline]
 #[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,avx2,fma")]
-fn row<const N: usize, const Y: bool>(
+fn clamped<const N: usize, const Y: bool>(
+    inp: &Inputs<'_>,
+    k: &Coeffs,
+    y: usize,
+    out: [&mut [f32]; 4],
+    lum: &mut [f32],
+    mask: &mut [u8],
+    flags: &mut [u32],
+) -> usize {
+    if inp.capped {
+        row::<N, Y, false>(inp, k, y, out, lum, mask, flags)
+    } else {
+        row::<N, Y, true>(inp, k, y, out, lum, mask, flags)
+    }
+}
+
+/// The row with `N` exposures; `Y`: write the Y row too; `C`: clamp each DN to `max_dn`.
+#[inline]
+#[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,avx2,fma")]
+fn row<const N: usize, const Y: bool, const C: bool>(
     inp: &Inputs<'_>,
     k: &Coeffs,
     y: usize,
@@ -105,7 +126,7 @@ fn row<const N: usize, const Y: bool>(
             let i0 = x0 + b * LANES;
             // SAFETY: `i0 + LANES <= x0 + n <= w`, the length of every input and output row,
             // and `flags` has `n` words.
-            any = unsafe { block::<N, Y>(&c, &rows, outs, i0, !0, flags, i0 - x0, any) };
+            any = unsafe { block::<N, Y, C>(&c, &rows, outs, i0, !0, flags, i0 - x0, any) };
         }
         let tail = n - blocks * LANES;
         if tail > 0 {
@@ -114,7 +135,7 @@ fn row<const N: usize, const Y: bool>(
             let lanes = ((1u32 << tail) - 1) as __mmask16;
             // SAFETY: the masked loads and stores touch lanes below `tail` only, which are
             // `i0..x0 + n <= w` of every row and `i0 - x0..n` of `flags`.
-            any = unsafe { block::<N, Y>(&c, &rows, outs, i0, lanes, flags, i0 - x0, any) };
+            any = unsafe { block::<N, Y, C>(&c, &rows, outs, i0, lanes, flags, i0 - x0, any) };
         }
         let mask = &mut mask[x0..x0 + n];
         if _mm512_test_epi32_mask(any, any) == 0 {
@@ -155,7 +176,7 @@ struct Consts<const N: usize> {
 /// Every lane in `lanes` is inside every row at `i0` and inside `flags` at `f0`.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-unsafe fn block<const N: usize, const Y: bool>(
+unsafe fn block<const N: usize, const Y: bool, const C: bool>(
     c: &Consts<N>,
     rows: &[[&[u16]; N]; 4],
     outs: [*mut f32; 5],
@@ -187,7 +208,12 @@ unsafe fn block<const N: usize, const Y: bool>(
                 // `Kernel::sample`: the DN clamped to `max_dn`, its hat weight, the terms; the
                 // first sample starts the sums, the others add with one rounding (FMA), as the
                 // AVX2 kernel does.
-                let z = _mm512_cvtepi32_ps(_mm512_cvtepu16_epi32(_mm256_min_epu16(raw, c.max_u16)));
+                let raw = if C {
+                    _mm256_min_epu16(raw, c.max_u16)
+                } else {
+                    raw
+                };
+                let z = _mm512_cvtepi32_ps(_mm512_cvtepu16_epi32(raw));
                 let w = _mm512_min_ps(z, _mm512_sub_ps(c.max_f, z));
                 if e == 0 {
                     (num, den) = (_mm512_mul_ps(z, w), _mm512_mul_ps(w, c.te[e]));
