@@ -119,7 +119,8 @@ struct Inputs<'a> {
     width: usize,
     coeffs: Option<Coeffs>,
     /// Every exposure's samples are at most `max_dn` (the window's bounds): the all-channel
-    /// kernels skip their per-sample clamp.
+    /// kernels skip their per-sample clamp (x86_64 only: elsewhere the portable kernel clamps).
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     capped: bool,
 }
 
