@@ -101,24 +101,7 @@ fn row<const N: usize, const Y: bool, const C: bool>(
     flags: &mut [u32],
 ) -> usize {
     let w = mask.len();
-    let fr = &inp.frames[..N];
-    // Once per row (built per 768-pixel piece with `array::from_fn`, these slices had cost
-    // 750 instructions a piece, 1 per pixel).
-    let mut rows: [[&[u16]; N]; 4] = [[&[]; N]; 4];
-    for (c, rc) in rows.iter_mut().enumerate() {
-        for (e, r) in rc.iter_mut().enumerate() {
-            *r = &fr[e].planes.planes[c].row(y)[..w];
-        }
-    }
-    let mut te = [0.0f32; N];
-    for (t, f) in te.iter_mut().zip(fr) {
-        *t = f.te;
-    }
-    let kern: [Kernel; 4] = std::array::from_fn(|c| Kernel {
-        max_dn: inp.max_dn,
-        bit: 1u32 << c,
-        te_min: inp.te_min,
-    });
+    let (rows, te, kern) = row_inputs::<N>(inp, y, w);
     let [o0, o1, o2, o3] = out.map(|o| &mut o[..w]);
     let lum = if Y { &mut lum[..w] } else { lum };
 
@@ -248,6 +231,37 @@ fn row<const N: usize, const Y: bool, const C: bool>(
         x0 += n;
     }
     saturated
+}
+
+/// Row `y`'s per-row inputs of the all-channel kernels (this one and the AVX-512 copy): the
+/// first `w` samples of each channel's row in each exposure, the exposures' `te`, and each
+/// channel's scalar [`Kernel`]. Once per row (built per 768-pixel piece with
+/// `array::from_fn`, the slices had cost 750 instructions a piece, 1 per pixel); inlined, so
+/// that it is compiled with each kernel's target features.
+#[inline(always)]
+#[allow(clippy::type_complexity)]
+pub(super) fn row_inputs<'a, const N: usize>(
+    inp: &Inputs<'a>,
+    y: usize,
+    w: usize,
+) -> ([[&'a [u16]; N]; 4], [f32; N], [Kernel; 4]) {
+    let fr = &inp.frames[..N];
+    let mut rows: [[&'a [u16]; N]; 4] = [[&[]; N]; 4];
+    for (c, rc) in rows.iter_mut().enumerate() {
+        for (e, r) in rc.iter_mut().enumerate() {
+            *r = &fr[e].planes.planes[c].row(y)[..w];
+        }
+    }
+    let mut te = [0.0f32; N];
+    for (t, f) in te.iter_mut().zip(fr) {
+        *t = f.te;
+    }
+    let kern: [Kernel; 4] = std::array::from_fn(|c| Kernel {
+        max_dn: inp.max_dn,
+        bit: 1u32 << c,
+        te_min: inp.te_min,
+    });
+    (rows, te, kern)
 }
 
 /// The rare flagged pixels of the piece at `x0` (saturated in every exposure; `flags` and

@@ -13,7 +13,7 @@
 //!   are one more block with masked loads and stores, instead of the scalar kernel per pixel:
 //!   its missing lanes read DN 0, which merges to 0 with no flag (black), and are not stored.
 
-use super::{Coeffs, Inputs, Kernel};
+use super::{all_channels, Coeffs, Inputs};
 use std::arch::x86_64::*;
 
 /// Pixels per block: one vector of 16 f32.
@@ -82,22 +82,7 @@ fn row<const N: usize, const Y: bool, const C: bool>(
     flags: &mut [u32],
 ) -> usize {
     let w = mask.len();
-    let fr = &inp.frames[..N];
-    let mut rows: [[&[u16]; N]; 4] = [[&[]; N]; 4];
-    for (c, rc) in rows.iter_mut().enumerate() {
-        for (e, r) in rc.iter_mut().enumerate() {
-            *r = &fr[e].planes.planes[c].row(y)[..w];
-        }
-    }
-    let mut te = [0.0f32; N];
-    for (t, f) in te.iter_mut().zip(fr) {
-        *t = f.te;
-    }
-    let kern: [Kernel; 4] = std::array::from_fn(|c| Kernel {
-        max_dn: inp.max_dn,
-        bit: 1u32 << c,
-        te_min: inp.te_min,
-    });
+    let (rows, te, kern) = all_channels::row_inputs::<N>(inp, y, w);
     let [o0, o1, o2, o3] = out.map(|o| &mut o[..w]);
     let lum = if Y { &mut lum[..w] } else { lum };
     let outs: [*mut f32; 5] = [
@@ -141,7 +126,7 @@ fn row<const N: usize, const Y: bool, const C: bool>(
         if _mm512_test_epi32_mask(any, any) == 0 {
             mask.fill(0);
         } else {
-            saturated += super::all_channels::fix_flagged::<N, Y>(
+            saturated += all_channels::fix_flagged::<N, Y>(
                 inp,
                 k,
                 &kern,
